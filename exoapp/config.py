@@ -1,0 +1,288 @@
+"""Typed configuration: dataclasses with the paper's defaults, loaded from TOML and validated.
+
+Every field carries its unit and purpose in its metadata (``param(...)``). Loading rejects unknown
+keys, wrong types and out-of-range values with a :class:`ConfigError` naming the dotted key, so a
+typo in a clinic's config never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import tomli_w
+
+from exoapp.errors import ConfigError
+
+T = TypeVar("T")
+
+# Table 3: joint range of motion (deg), joints 1..5.
+TABLE3_Q_MIN_DEG = (-90.0, -45.0, -30.0, -5.0, -30.0)
+TABLE3_Q_MAX_DEG = (30.0, 115.0, 30.0, 120.0, 30.0)
+# Table 2: continuous torque (N·m), joints 1..5.
+TABLE2_TAU_MAX_NM = (49.0, 49.0, 48.0, 48.0, 48.0)
+
+
+def param(default: Any, unit: str, doc: str, *, lo: float | None = None, hi: float | None = None,
+          lo_open: bool = False) -> Any:
+    """A config field with its unit, purpose and allowed range (checked element-wise)."""
+    meta = {"unit": unit, "doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open}
+    if isinstance(default, (list, tuple)):
+        value = tuple(default)
+        return field(default_factory=lambda: value, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = param(1000.0, "Hz", "control-task rate (the paper runs at 1 kHz)", lo=50, hi=4000)
+    spin_s: float = param(200e-6, "s", "sleep until this long before a deadline, then spin", lo=0, hi=2e-3)
+    switch_interval_s: float = param(
+        2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)",
+        lo=1e-5, hi=5e-3)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    upper_arm_m: float = param(0.30, "m", "upper-arm segment length (shoulder to elbow)", lo=0.22, hi=0.42)
+    forearm_m: float = param(0.26, "m", "forearm segment length (elbow to wrist)", lo=0.18, hi=0.58)
+    joint0_rad: float = param(0.0, "rad", "setting of the passive joint 0 (locked in the model)",
+                              lo=-0.35, hi=0.35)
+    q_min_deg: tuple[float, ...] = param(TABLE3_Q_MIN_DEG, "deg", "session lower range, joints 1-5 "
+                                         "(may only tighten Table 3)")
+    q_max_deg: tuple[float, ...] = param(TABLE3_Q_MAX_DEG, "deg", "session upper range, joints 1-5 "
+                                         "(may only tighten Table 3)")
+    tau_max_Nm: tuple[float, ...] = param(TABLE2_TAU_MAX_NM, "N·m", "torque saturation, joints 1-5 "
+                                          "(may only tighten Table 2)", lo=0, lo_open=True)
+    qd_max_rad_s: tuple[float, ...] = param((2.0, 2.0, 2.5, 2.5, 3.0), "rad/s",
+                                            "joint velocity limit, joints 1-5", lo=0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class SeaConfig:
+    """Series elastic actuators of joints 3-5, eqs. (1)-(2)."""
+
+    stiffness_Nm_rad: tuple[float, ...] = param((300.0, 300.0, 150.0), "N·m/rad",
+                                                "spring stiffness K", lo=1.0, hi=1e5)
+    rotor_inertia_kgm2: tuple[float, ...] = param((0.030, 0.030, 0.015), "kg·m²",
+                                                  "motor-side inertia B at the output", lo=0, lo_open=True)
+    motor_tau_max_Nm: tuple[float, ...] = param((48.0, 48.0, 48.0), "N·m",
+                                                "AK80-64 output torque limit", lo=0, lo_open=True)
+    motor_speed_max_rad_s: tuple[float, ...] = param((8.0, 8.0, 8.0), "rad/s",
+                                                     "AK80-64 output speed limit (MIT-mode range)",
+                                                     lo=0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class TrueFrictionConfig:
+    """The simulator's true friction, eq. (38) first line, joints 3-5 (see docs/simulation.md)."""
+
+    a_Nm: tuple[float, ...] = param((0.55, 1.05, 0.40), "N·m", "Coulomb level a_f", lo=0)
+    b_Nm: tuple[float, ...] = param((0.30, 0.70, 0.25), "N·m", "Stribeck excess b_f", lo=0)
+    c_s_rad: tuple[float, ...] = param((4.0, 2.0, 3.0), "s/rad", "Stribeck decay c_f", lo=0)
+    d_Nms_rad: tuple[float, ...] = param((0.20, 9.0, 0.50), "N·m·s/rad", "viscous d_f", lo=0)
+    v_smooth_rad_s: float = param(0.01, "rad/s", "tanh width replacing sgn at rest", lo=1e-5, hi=0.2)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Noise, bias and quantization of the simulated sensors."""
+
+    q_noise_rad: float = param(2e-4, "rad", "joint-encoder noise (1 sigma)", lo=0)
+    q_quant_rad: float = param(2 * math.pi / 2**17, "rad", "joint-encoder resolution", lo=0)
+    qd_noise_rad_s: float = param(5e-3, "rad/s", "joint-velocity estimate noise (1 sigma)", lo=0)
+    theta_noise_rad: float = param(1e-4, "rad", "motor-encoder noise (1 sigma)", lo=0)
+    thetad_noise_rad_s: float = param(5e-3, "rad/s", "motor-velocity noise (1 sigma)", lo=0)
+    spring_noise_Nm: float = param(0.03, "N·m", "potentiometer spring-torque noise (1 sigma)", lo=0)
+    tau_j_noise_Nm: float = param(0.03, "N·m", "joint torque-sensor noise (1 sigma)", lo=0)
+    tau_e_noise_Nm: float = param(0.05, "N·m", "interaction-torque noise (1 sigma)", lo=0)
+    tau_e_bias_Nm: tuple[float, ...] = param((0.0,) * 5, "N·m", "interaction-torque bias, joints 1-5")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    substeps: int = param(1, "-", "physics steps per control tick", lo=1, hi=20)
+    gui: bool = param(False, "-", "open the PyBullet GUI")
+    friction: TrueFrictionConfig = field(default_factory=TrueFrictionConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    patient: bool = param(True, "-", "strap the simulated patient to the robot")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Variable-impedance controller, eqs. (3), (4), (40)-(45); defaults from the paper's Results."""
+
+    C_d: tuple[float, ...] = param((10.0,) * 5, "N·m·s/rad", "desired damping C_d (diagonal)", lo=0,
+                                   lo_open=True)
+    K_d: tuple[float, ...] = param((50.0,) * 5, "N·m/rad", "desired stiffness K_d (diagonal)", lo=0)
+    K_v: tuple[float, ...] = param((1.1,) * 3, "N·m·s/rad", "fast-term gain K_v, eq. (4)", lo=0)
+    K_z: tuple[float, ...] = param((1.5, 0.6, 0.7, 4.0, 1.8), "N·m·s/rad", "slow-term gain K_z, eq. (45)",
+                                   lo=0, lo_open=True)
+    k_g: float = param(0.2, "N·m", "robust term k_g·sgn(z), eq. (45)", lo=0)
+    z_boundary: float = param(0.02, "rad/s", "boundary layer replacing sgn(z) by tanh(z/φ)", lo=1e-6)
+    lambda1: float = param(0.5, "-", "w(s) range λ1, eq. (40)", lo=0)
+    chi1: float = param(0.04, "-", "w(s) score normalisation χ1, eq. (40)", lo=0, lo_open=True)
+    chi2: float = param(8.75, "-", "w(s) offset χ2, eq. (40)")
+    lambda2: float = param(1.5, "-", "w(s) median λ2, eq. (40)", lo=0, lo_open=True)
+    friction_file: str = param("", "-", "TOML from `exoapp calibrate friction` (empty: no compensation)")
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    flush_period_s: float = param(0.5, "s", "ring buffer -> Parquet/Rerun flush period", lo=0.02, hi=1.0)
+    ring_s: float = param(8.0, "s", "ring-buffer capacity in seconds of ticks", lo=1.0, hi=120)
+    rerun: bool = param(True, "-", "write recording.rrd")
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sea: SeaConfig = field(default_factory=SeaConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+
+    def check(self) -> None:
+        """Cross-field checks: limits only tighten the robot's own (Tables 2 and 3)."""
+        r = self.robot
+        for i in range(5):
+            lo, hi = r.q_min_deg[i], r.q_max_deg[i]
+            if lo >= hi:
+                raise ConfigError("robot.q_min_deg", f"joint {i + 1}: min {lo} >= max {hi} (inverted limits)")
+            if lo < TABLE3_Q_MIN_DEG[i] or hi > TABLE3_Q_MAX_DEG[i]:
+                raise ConfigError(
+                    "robot.q_min_deg" if lo < TABLE3_Q_MIN_DEG[i] else "robot.q_max_deg",
+                    f"joint {i + 1}: [{lo}, {hi}] deg widens Table 3's "
+                    f"[{TABLE3_Q_MIN_DEG[i]}, {TABLE3_Q_MAX_DEG[i]}]",
+                    hint="session limits may only tighten the robot's range")
+            if r.tau_max_Nm[i] > TABLE2_TAU_MAX_NM[i]:
+                raise ConfigError("robot.tau_max_Nm", f"joint {i + 1}: {r.tau_max_Nm[i]} N·m exceeds "
+                                  f"Table 2's {TABLE2_TAU_MAX_NM[i]} N·m",
+                                  hint="torque limits may only tighten the robot's own")
+
+
+_LENGTHS = {  # expected lengths of tuple fields, by field name
+    "q_min_deg": 5, "q_max_deg": 5, "tau_max_Nm": 5, "qd_max_rad_s": 5, "tau_e_bias_Nm": 5,
+    "C_d": 5, "K_d": 5, "K_z": 5, "K_v": 3, "stiffness_Nm_rad": 3, "rotor_inertia_kgm2": 3,
+    "motor_tau_max_Nm": 3, "motor_speed_max_rad_s": 3, "a_Nm": 3, "b_Nm": 3, "c_s_rad": 3, "d_Nms_rad": 3,
+}
+
+
+def _check_range(key: str, f: dataclasses.Field[Any], x: float, source: str) -> None:
+    if not math.isfinite(x):
+        raise ConfigError(key, f"{x} is not a finite number", source=source)
+    lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+    unit = f.metadata.get("unit", "")
+    if lo is not None and (x <= lo if f.metadata.get("lo_open") else x < lo):
+        rel = ">" if f.metadata.get("lo_open") else ">="
+        raise ConfigError(key, f"{x} out of range: must be {rel} {lo} {unit}".rstrip(), source=source)
+    if hi is not None and x > hi:
+        raise ConfigError(key, f"{x} out of range: must be <= {hi} {unit}".rstrip(), source=source)
+
+
+def _convert(key: str, f: dataclasses.Field[Any], tp: Any, value: Any, source: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"expected a table, got {type(value).__name__}", source=source)
+        return from_dict(tp, value, prefix=key + ".", source=source)  # type: ignore[arg-type]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true/false, got {value!r}", source=source)
+        return value
+    if tp is float or tp is int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"expected a number, got {value!r}", source=source)
+        if tp is int and not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}", source=source)
+        _check_range(key, f, float(value), source)
+        return tp(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}", source=source)
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(key, f"expected a list of numbers, got {value!r}", source=source)
+        n = _LENGTHS.get(key.rsplit(".", 1)[-1])
+        if n is not None and len(value) != n:
+            raise ConfigError(key, f"expected {n} values, got {len(value)}", source=source)
+        out = []
+        for x in value:
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise ConfigError(key, f"expected numbers, got {x!r}", source=source)
+            _check_range(key, f, float(x), source)
+            out.append(float(x))
+        return tuple(out)
+    if origin in (types.UnionType, typing.Union):
+        return value
+    raise ConfigError(key, f"unsupported config type {tp}", source=source)  # pragma: no cover
+
+
+def from_dict(cls: type[T], data: dict[str, Any], *, prefix: str = "", source: str = "") -> T:
+    """Build the dataclass ``cls`` from ``data``, rejecting unknown keys and bad values."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for k in data:
+        if k not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(prefix + k, "unknown key", source=source, hint=f"known keys: {known}")
+    kwargs = {k: _convert(prefix + k, fields[k], hints[k], v, source) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """The dataclass as a plain dict, ready for TOML (tuples become lists)."""
+    def conv(x: Any) -> Any:
+        if dataclasses.is_dataclass(x):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, tuple):
+            return [conv(v) for v in x]
+        return x
+    return conv(obj)  # type: ignore[no-any-return]
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML file, turning any parse or I/O failure into a one-line ConfigError."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("file", "not found", source=str(path), hint="check the path") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError("file", f"cannot read: {e}", source=str(path)) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("file", f"invalid TOML: {e}", source=str(path),
+                          hint="see docs/config.md for the format") from None
+
+
+def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> AppConfig:
+    """The app config: the paper's defaults, updated by a TOML file, then checked."""
+    data: dict[str, Any] = read_toml(path) if path else {}
+    if overrides:
+        data = _merge(data, overrides)
+    cfg = from_dict(AppConfig, data, source=str(path) if path else "")
+    cfg.check()
+    return cfg
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def dump_toml(data: dict[str, Any], path: Path) -> None:
+    """Write ``data`` as TOML atomically (temporary file, then rename)."""
+    from exoapp.sessions.atomic import atomic_write_bytes
+
+    atomic_write_bytes(Path(path), tomli_w.dumps(data).encode("utf-8"))

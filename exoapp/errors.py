@@ -1,0 +1,53 @@
+"""One root exception for everything exoapp raises on purpose.
+
+Every subclass says what went wrong *and* what to check, so the CLI can print one clear line and
+exit non-zero instead of a traceback.
+"""
+
+from __future__ import annotations
+
+
+class ExoappError(Exception):
+    """Root of all deliberate exoapp errors. ``hint`` tells the user what to do."""
+
+    def __init__(self, message: str, *, hint: str = "") -> None:
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return f"{self.message} ({self.hint})" if self.hint else self.message
+
+
+class ConfigError(ExoappError):
+    """A config or scenario value is unknown, of the wrong type or out of range."""
+
+    def __init__(self, key: str, message: str, *, source: str = "", hint: str = "") -> None:
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}{key}: {message}", hint=hint)
+        self.key = key
+        self.source = source
+
+
+class RobotModelError(ExoappError):
+    """The URDF is malformed or does not describe this robot."""
+
+
+class BackendError(ExoappError):
+    """The backend (simulation or hardware) failed or reported a fault."""
+
+
+class SensorFault(BackendError):
+    """A sensor value is stale, frozen, jumping or not finite."""
+
+
+class SessionError(ExoappError):
+    """A session folder is missing, damaged or cannot be written."""
+
+
+class ModeError(ExoappError):
+    """A training-mode plugin failed to load, enter or step."""
+
+
+class DataError(ExoappError):
+    """An input data file (CSV, NPZ) is malformed."""

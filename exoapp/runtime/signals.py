@@ -1,0 +1,71 @@
+"""The per-tick record: every signal of one control tick in one preallocated float64 vector.
+
+The tick writes into named views of ``TickRecord.row`` (no allocation), then the whole row is copied
+into the ring buffer in one assignment. The column names are those of ``signals.parquet``; all values
+are SI (s, rad, rad/s, N·m). Booleans are stored as 0.0/1.0 and written to Parquet as bool.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+# (group, width, first index): groups of width 5 are joints 1..5, width 3 are SEA joints 3..5.
+GROUPS: tuple[tuple[str, int, int], ...] = (
+    ("t", 1, 0),  # s, measured monotonic time of the tick (sim time in --fast)
+    ("tick", 1, 0),  # index of the tick
+    ("q", 5, 1),  # rad, joint positions (measured)
+    ("qd", 5, 1),  # rad/s, joint velocities (measured)
+    ("theta", 3, 3),  # rad, motor positions (measured)
+    ("thetad", 3, 3),  # rad/s, motor velocities (measured)
+    ("tau_s", 3, 3),  # N·m, spring torque from the potentiometers
+    ("tau_j", 3, 3),  # N·m, joint torque sensors
+    ("tau_e", 5, 1),  # N·m, interaction torque (measured)
+    ("q_h", 5, 1),  # rad, healthy-side stream (mirrored), NaN if none
+    ("q_r", 5, 1),  # rad, reference from the mode (before refinement)
+    ("q_d", 5, 1),  # rad, desired position (after refinement, interpolated)
+    ("qd_d", 5, 1),  # rad/s, desired velocity
+    ("z", 5, 1),  # rad/s, impedance vector, eq. (43)
+    ("u", 5, 1),  # N·m, command leaving the controller (after safety)
+    ("anomaly_score", 1, 0),  # -, latest anomaly score s
+    ("w", 1, 0),  # -, impedance weighting w(s), eq. (40)
+    ("late_s", 1, 0),  # s, wake-up lateness against the absolute deadline
+    ("tick_s", 1, 0),  # s, time spent inside the tick (wall clock)
+    ("overrun", 1, 0),  # bool, the tick was late by more than half a period
+    ("safety_state", 1, 0),  # 0 ok, 1 clamped, 2 stopping, 3 stopped
+    ("safety_flags", 1, 0),  # bitmask of exoapp.control.safety.Flag active this tick
+    ("label_anomaly", 1, 0),  # bool, a scenario event is active (sim ground truth)
+)
+
+BOOL_COLUMNS = frozenset({"overrun", "label_anomaly"})
+INT_COLUMNS = frozenset({"tick", "safety_state", "safety_flags"})
+
+
+def _columns() -> tuple[tuple[str, ...], dict[str, slice]]:
+    names: list[str] = []
+    slices: dict[str, slice] = {}
+    for group, width, first in GROUPS:
+        start = len(names)
+        names += [group] if width == 1 else [f"{group}_{first + i}" for i in range(width)]
+        slices[group] = slice(start, len(names))
+    return tuple(names), slices
+
+
+COLUMNS, SLICES = _columns()
+N_COLUMNS = len(COLUMNS)
+
+
+class TickRecord:
+    """Named views into one preallocated row; ``rec.q[:] = ...`` writes column q_1..q_5."""
+
+    __slots__ = ("row", *(g for g, _, _ in GROUPS))
+
+    def __init__(self) -> None:
+        self.row: NDArray[np.float64] = np.zeros(N_COLUMNS)
+        for g, _, _ in GROUPS:
+            object.__setattr__(self, g, self.row[SLICES[g]])
+        self.q_h[:] = np.nan
+
+    def set(self, group: str, value: float) -> None:
+        """Set a scalar column (t, tick, w, ...)."""
+        self.row[SLICES[group].start] = value
