@@ -83,10 +83,10 @@ class SeaConfig:
 class TrueFrictionConfig:
     """The simulator's true friction, eq. (38) first line, joints 3-5 (see docs/simulation.md)."""
 
-    a_Nm: tuple[float, ...] = param((0.55, 1.05, 0.40), "N·m", "Coulomb level a_f", lo=0)
-    b_Nm: tuple[float, ...] = param((0.30, 0.70, 0.25), "N·m", "Stribeck excess b_f", lo=0)
-    c_s_rad: tuple[float, ...] = param((4.0, 2.0, 3.0), "s/rad", "Stribeck decay c_f", lo=0)
-    d_Nms_rad: tuple[float, ...] = param((0.20, 9.0, 0.50), "N·m·s/rad", "viscous d_f", lo=0)
+    a_Nm: tuple[float, ...] = param((0.10, 1.45, 0.22), "N·m", "Coulomb level a_f", lo=0)
+    b_Nm: tuple[float, ...] = param((0.80, 0.30, 0.72), "N·m", "Stribeck excess b_f", lo=0)
+    c_s_rad: tuple[float, ...] = param((3.0, 6.0, 10.6), "s/rad", "Stribeck decay c_f", lo=0)
+    d_Nms_rad: tuple[float, ...] = param((0.05, 11.2, 0.155), "N·m·s/rad", "viscous d_f", lo=0)
     v_smooth_rad_s: float = param(0.01, "rad/s", "tanh width replacing sgn at rest", lo=1e-5, hi=0.2)
 
 
@@ -111,7 +111,6 @@ class SimConfig:
     gui: bool = param(False, "-", "open the PyBullet GUI")
     friction: TrueFrictionConfig = field(default_factory=TrueFrictionConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
-    patient: bool = param(True, "-", "strap the simulated patient to the robot")
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,7 @@ class Dynamics:
         self.nv = self.model.nv
         self._zero = np.zeros(self.nv)
         self._M = np.zeros((self.nv, self.nv))
+        self._lower = np.tril_indices(self.nv, -1)
 
     @classmethod
     def for_segments(cls, upper_arm_m: float, forearm_m: float, joint0_rad: float = 0.0) -> Dynamics:
@@ -54,10 +55,11 @@ class Dynamics:
 
     def mass_matrix(self, q: Vec) -> Vec:
         """M(q), symmetric (crba fills the upper triangle only)."""
-        pin.crba(self.model, self.data, q)
-        M = self.data.M
-        self._M[:] = np.triu(M) + np.triu(M, 1).T
-        return self._M
+        M = pin.crba(self.model, self.data, q)
+        out = self._M
+        out[:] = M
+        out[self._lower] = M.T[self._lower]
+        return out
 
     def coriolis_matrix(self, q: Vec, qd: Vec) -> Vec:
         """C(q, q̇) with Ṁ − 2C skew-symmetric (pinocchio's Christoffel form)."""

@@ -21,7 +21,7 @@ GROUPS: tuple[tuple[str, int, int], ...] = (
     ("tau_s", 3, 3),  # N·m, spring torque from the potentiometers
     ("tau_j", 3, 3),  # N·m, joint torque sensors
     ("tau_e", 5, 1),  # N·m, interaction torque (measured)
-    ("q_h", 5, 1),  # rad, healthy-side stream (mirrored), NaN if none
+    ("q_h", 5, 1),  # rad, healthy-side stream as received (left arm's own convention), NaN if none
     ("q_r", 5, 1),  # rad, reference from the mode (before refinement)
     ("q_d", 5, 1),  # rad, desired position (after refinement, interpolated)
     ("qd_d", 5, 1),  # rad/s, desired velocity

@@ -1,0 +1,236 @@
+"""PyBullet simulation backend: rigid links at 1 kHz, SEAs on joints 3-5, friction, sensors, patient.
+
+What is simulated, and how (details in docs/simulation.md):
+
+* Links: PyBullet multibody from the generated URDF with joint 0 fixed at its setting,
+  ``URDF_USE_INERTIA_FROM_FILE``, all damping zero, so that it matches pinocchio's reduced model.
+* Joints 1-2: direct drive, u is the joint torque (saturated at Table 2).
+* Joints 3-5: SEAs, eq. (2), integrated exactly per step (:mod:`.sea`); the link receives the mean
+  spring torque. The drive saturates torque and motor speed like the AK80-64 firmware.
+* True friction, eq. (38) first line, on joints 3-5: a PyBullet velocity motor with target 0 and a
+  force limit equal to the friction magnitude at the current speed. That is an implicit
+  (constraint) Coulomb/Stribeck/viscous friction, stable at rest where an explicit sgn() would chatter.
+* The patient (the world) adds its interaction torque τ_e.
+* Torques are re-sent every step: PyBullet's TORQUE_CONTROL forces last one step only.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Protocol
+
+import numpy as np
+from exoapp.backends.sim._pybullet import p
+from numpy.typing import NDArray
+
+from exoapp.backends.base import Command, DriveMode, Sensors
+from exoapp.backends.sim.sea import SeaBank, friction_magnitude
+from exoapp.config import AppConfig
+from exoapp.errors import BackendError
+from exoapp.robot.urdf import ACTIVE_JOINTS, generate_urdf, validate_urdf
+
+Vec = NDArray[np.float64]
+
+
+class World(Protocol):
+    """What the simulated environment provides beside the robot: the patient and the mocap stream."""
+
+    def interaction_torque(self, t: float, q: Vec, qd: Vec, out: Vec) -> None:
+        """Write the true τ_e (N·m, joints 1-5) the patient applies at time t."""
+
+    def healthy_side(self, t: float, out: Vec) -> float:
+        """Write the healthy-side stream's latest sample (rad); return its age (s, inf if none)."""
+
+    def label(self, t: float) -> bool:
+        """True while a scenario event is active (anomaly ground truth)."""
+
+
+class NoWorld:
+    """No patient, no stream."""
+
+    def interaction_torque(self, t: float, q: Vec, qd: Vec, out: Vec) -> None:
+        out[:] = 0.0
+
+    def healthy_side(self, t: float, out: Vec) -> float:
+        out[:] = np.nan
+        return math.inf
+
+    def label(self, t: float) -> bool:
+        return False
+
+
+class SimBackend:
+    """The simulated exoskeleton behind the :class:`~exoapp.backends.base.Backend` interface."""
+
+    name = "sim"
+
+    def __init__(self, cfg: AppConfig, *, world: World | None = None, q0: Vec | None = None,
+                 seed: int = 0, dt_s: float | None = None) -> None:
+        self.cfg = cfg
+        self.dt_s = dt_s if dt_s is not None else 1.0 / cfg.loop.rate_hz
+        self.world: World = world if world is not None else NoWorld()
+        self.rng = np.random.default_rng(seed)
+        self.sensors = Sensors()
+        self.t = 0.0
+        self.enabled = False
+        self.estopped = False
+        sc = cfg.sim
+        self.substeps = sc.substeps
+        h = self.dt_s / self.substeps
+        r = cfg.robot
+        self.tau_max = np.asarray(r.tau_max_Nm)
+        s = cfg.sea
+        self.sea = SeaBank(np.asarray(s.stiffness_Nm_rad), np.asarray(s.rotor_inertia_kgm2),
+                           np.minimum(s.motor_tau_max_Nm, self.tau_max[2:]),
+                           np.asarray(s.motor_speed_max_rad_s), h)
+        f = sc.friction
+        self._fa, self._fb = np.asarray(f.a_Nm), np.asarray(f.b_Nm)
+        self._fc, self._fd = np.asarray(f.c_s_rad), np.asarray(f.d_Nms_rad)
+        self._sn = sc.sensors
+
+        self.client = p.connect(p.GUI if sc.gui else p.DIRECT)
+        if self.client < 0:
+            raise BackendError("PyBullet could not start", hint="with --gui, a display is needed")
+        try:
+            self._load(h, r.upper_arm_m, r.forearm_m, r.joint0_rad)
+        except BaseException:
+            p.disconnect(self.client)
+            raise
+        # Preallocated per-step buffers.
+        self.q = np.zeros(5)
+        self.qd = np.zeros(5)
+        self.tau_e_true = np.zeros(5)
+        self.tau_f_true = np.zeros(3)
+        self._tau = np.zeros(5)
+        self._fric = np.zeros(3)
+        self._zero3 = [0.0, 0.0, 0.0]
+        self._truth: dict[str, Any] = {"label_anomaly": False, "tau_e": self.tau_e_true,
+                                       "tau_f": self.tau_f_true, "q": self.q, "qd": self.qd}
+        self.reset(np.zeros(5) if q0 is None else np.asarray(q0, dtype=float))
+
+    # ----------------------------------------------------------------- setup
+    def _load(self, h: float, upper: float, forearm: float, joint0: float) -> None:
+        c = self.client
+        text = generate_urdf(upper, forearm, joint0_fixed_rad=joint0)
+        validate_urdf(text, "sim URDF", expected=ACTIVE_JOINTS)
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "exo.urdf"
+            path.write_text(text, encoding="utf-8")
+            self.body = p.loadURDF(str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                   physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(h, physicsClientId=c)
+        names = [p.getJointInfo(self.body, j, physicsClientId=c)[1].decode()
+                 for j in range(p.getNumJoints(self.body, physicsClientId=c))]
+        self.jidx = [names.index(n) for n in ACTIVE_JOINTS]
+        self.sea_idx = self.jidx[2:]
+        for j in range(-1, p.getNumJoints(self.body, physicsClientId=c)):
+            p.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                             physicsClientId=c)
+        # Free the default velocity motors; friction motors are set every step.
+        p.setJointMotorControlArray(self.body, self.jidx, p.VELOCITY_CONTROL, forces=[0.0] * 5,
+                                    physicsClientId=c)
+
+    def reset(self, q0: Vec) -> None:
+        """Put the robot at rest at q0 (rad) with relaxed springs."""
+        for k, j in enumerate(self.jidx):
+            p.resetJointState(self.body, j, float(q0[k]), 0.0, physicsClientId=self.client)
+        self.q[:] = q0
+        self.qd[:] = 0.0
+        self.sea.reset(self.q[2:])
+        self.t = 0.0
+        self._measure()
+
+    # ----------------------------------------------------------------- Backend
+    def enable(self) -> None:
+        if self.estopped:
+            raise BackendError("emergency stop is latched", hint="reopen the backend to clear it")
+        self.enabled = True
+
+    def disable(self) -> None:
+        self.enabled = False
+
+    def estop(self) -> None:
+        self.estopped = True
+        self.enabled = False
+
+    def read(self) -> Sensors:
+        return self.sensors
+
+    def write(self, cmd: Command) -> None:
+        """Apply the command and advance the simulation by one control period."""
+        active = self.enabled and cmd.mode == DriveMode.TORQUE
+        for _ in range(self.substeps):
+            self._step(cmd.u if active else None, damping=self.enabled and cmd.mode == DriveMode.DAMPING)
+        self._measure()
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth, one dict updated in place every step (keep the reference)."""
+        return self._truth
+
+    def close(self) -> None:
+        self.enabled = False
+        if self.client is not None and self.client >= 0:
+            try:
+                p.disconnect(self.client)
+            except p.error:
+                pass
+            self.client = -1
+
+    def __enter__(self) -> SimBackend:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, e: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- physics
+    def _step(self, u: Vec | None, *, damping: bool) -> None:
+        c, q, qd = self.client, self.q, self.qd
+        tau = self._tau
+        if u is None:
+            u5 = np.zeros(5)
+            if damping:  # the drives' own safe damping (used while stopping)
+                u5[:2] = -2.0 * qd[:2]
+                u5[2:] = -2.0 * self.sea.thetad
+        else:
+            u5 = u
+        np.clip(u5[:2], -self.tau_max[:2], self.tau_max[:2], out=tau[:2])
+        tau[2:] = self.sea.step(u5[2:], q[2:])
+        self.world.interaction_torque(self.t, q, qd, self.tau_e_true)
+        tau += self.tau_e_true
+        fr = friction_magnitude(qd[2:], self._fa, self._fb, self._fc, self._fd)
+        p.setJointMotorControlArray(self.body, self.sea_idx, p.VELOCITY_CONTROL,
+                                    targetVelocities=self._zero3, forces=fr.tolist(), physicsClientId=c)
+        p.setJointMotorControlArray(self.body, self.jidx, p.TORQUE_CONTROL, forces=tau.tolist(),
+                                    physicsClientId=c)
+        p.stepSimulation(physicsClientId=c)
+        self.t += self.dt_s / self.substeps
+        states = p.getJointStates(self.body, self.jidx, physicsClientId=c)
+        for k in range(5):
+            st = states[k]
+            q[k] = st[0]
+            qd[k] = st[1]
+        for k in range(3):
+            self.tau_f_true[k] = states[2 + k][3]  # the friction motor's applied torque
+
+    def _measure(self) -> None:
+        """Fill the sensor snapshot from the true state: noise, bias, quantization."""
+        s, sn, rng = self.sensors, self._sn, self.rng
+        s.t_s = self.t
+        qn = self.q + rng.normal(0.0, sn.q_noise_rad, 5) if sn.q_noise_rad > 0 else self.q.copy()
+        if sn.q_quant_rad > 0:
+            qn = np.round(qn / sn.q_quant_rad) * sn.q_quant_rad
+        s.q[:] = qn
+        s.qd[:] = self.qd + rng.normal(0.0, sn.qd_noise_rad_s, 5)
+        s.theta[:] = self.sea.theta + rng.normal(0.0, sn.theta_noise_rad, 3)
+        s.thetad[:] = self.sea.thetad + rng.normal(0.0, sn.thetad_noise_rad_s, 3)
+        spring = self.sea.spring_torque(self.q[2:])
+        s.tau_s[:] = spring + rng.normal(0.0, sn.spring_noise_Nm, 3)
+        s.tau_j[:] = spring + self.tau_f_true + rng.normal(0.0, sn.tau_j_noise_Nm, 3)
+        s.tau_e[:] = self.tau_e_true + np.asarray(sn.tau_e_bias_Nm) + rng.normal(0.0, sn.tau_e_noise_Nm, 5)
+        s.age_q_h_s = self.world.healthy_side(self.t, s.q_h)
+        self._truth["label_anomaly"] = self.world.label(self.t)

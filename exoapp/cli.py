@@ -1,0 +1,146 @@
+"""The ``exoapp`` command line. Each command parses, builds options and calls one library function."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from exoapp.errors import ExoappError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Control software for a dual-mode upper-limb rehabilitation exoskeleton.")
+
+
+def _fail(e: ExoappError) -> None:
+    typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+def _parse_options(items: list[str]) -> dict[str, Any]:
+    """--option key=value pairs; values are parsed as TOML scalars (numbers, booleans, strings)."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for it in items:
+        if "=" not in it:
+            raise ExoappError(f"--option {it!r}: expected key=value")
+        k, v = it.split("=", 1)
+        try:
+            out[k.strip()] = tomllib.loads(f"v = {v}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+@app.command()
+def run(
+    mode: Annotated[str, typer.Option(help="training mode (see `exoapp modes`)")] = "hold",
+    backend: Annotated[str, typer.Option(help="sim (PyBullet) or can")] = "sim",
+    duration: Annotated[float | None, typer.Option(
+        help="session length in seconds, safe stop included (default: the scenario's)")] = None,
+    seed: Annotated[int, typer.Option(help="random seed (sensor noise, patient, stream)")] = 0,
+    scenario: Annotated[Path | None, typer.Option(help="scenario TOML (docs/scenarios.md)")] = None,
+    realtime: Annotated[bool, typer.Option("--realtime/--fast",
+                                           help="wall-clock 1 kHz, or simulation as fast as it goes")] = False,
+    sessions: Annotated[Path, typer.Option(help="folder for session recordings")] = Path("sessions"),
+    gui: Annotated[bool, typer.Option(help="open the PyBullet GUI")] = False,
+    config: Annotated[Path | None, typer.Option(help="config TOML (docs/config.md)")] = None,
+    option: Annotated[list[str] | None, typer.Option(help="mode option key=value (repeatable)")] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+) -> None:
+    """Run a training session and record it under SESSIONS/<timestamp>-<mode>/."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from exoapp.runtime.session import RunOptions, run_session
+
+    try:
+        opts = RunOptions(mode=mode, backend=backend, duration_s=duration, seed=seed, scenario=scenario,
+                          realtime=realtime, sessions_dir=sessions, gui=gui, config=config,
+                          mode_options=_parse_options(option or []))
+        if quiet:
+            path = run_session(opts)
+        else:
+            with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                          TextColumn("{task.completed:.1f}/{task.total:.1f} s"), TimeRemainingColumn(),
+                          transient=True) as bar:
+                task = bar.add_task(f"{mode} ({'realtime' if realtime else 'fast'})", total=duration or 1)
+                path = run_session(opts, progress=lambda t, total: bar.update(task, completed=t,
+                                                                               total=total))
+    except ExoappError as e:
+        _fail(e)
+        return
+    from exoapp.sessions.readers import read_summary
+
+    s = read_summary(path)
+    loop = s.get("loop", {})
+    typer.echo(f"session: {path}")
+    typer.echo(f"  {s.get('ticks')} ticks, {s.get('duration_s', 0):.2f} s; lateness p99 "
+               f"{loop.get('late_p99_s', 0) * 1e6:.0f} us, missed {loop.get('missed')}; "
+               f"tracking RMSE (deg) {', '.join(f'{x:.2f}' for x in s.get('tracking_rmse_deg', []))}")
+    if s.get("safety_events"):
+        typer.echo(f"  safety events: {len(s['safety_events'])} (see events.jsonl)")
+    typer.echo(f"  view it: exoapp view {path}")
+
+
+@app.command()
+def modes() -> None:
+    """List the training modes found through the `exoapp.modes` entry points."""
+    from exoapp.modes.registry import discover
+
+    infos = discover()
+    if not infos:
+        typer.echo("no modes installed")
+    for m in infos:
+        if m.error:
+            typer.secho(f"  {m.name:<14} BROKEN  {m.target} ({m.distribution}): {m.error}",
+                        fg=typer.colors.RED)
+        else:
+            typer.echo(f"  {m.name:<14} {m.summary}  [{m.target}, {m.distribution}]")
+
+
+@app.command("sessions")
+def sessions_cmd(
+    root: Annotated[Path, typer.Argument(help="sessions folder")] = Path("sessions"),
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
+) -> None:
+    """List recorded sessions with their key figures."""
+    from exoapp.sessions.readers import list_sessions
+
+    items = list_sessions(root)
+    if as_json:
+        typer.echo(json.dumps([i.as_dict() for i in items], indent=2))
+        return
+    if not items:
+        typer.echo(f"no sessions in {root}")
+    for i in items:
+        typer.echo(i.line())
+
+
+@app.command()
+def view(session: Annotated[Path, typer.Argument(help="a session folder")]) -> None:
+    """Open a session's recording.rrd in the Rerun viewer (or print the command that does)."""
+    rrd = session / "recording.rrd" if session.is_dir() else session
+    if not rrd.exists():
+        _fail(ExoappError(f"{rrd}: no recording", hint="is this a session folder?"))
+    viewer = shutil.which("rerun")
+    cmd = [viewer or "rerun", str(rrd)]
+    if viewer is None or not sys.stdout.isatty():
+        typer.echo(" ".join(cmd))
+        return
+    import subprocess
+
+    subprocess.Popen(cmd)  # noqa: S603  (the viewer is the user's own rerun install)
+    typer.echo(f"opened {rrd} in the Rerun viewer")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

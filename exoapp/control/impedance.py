@@ -1,0 +1,126 @@
+"""The singular-perturbation variable-impedance controller, eqs. (3), (4) and (40)-(45).
+
+    u   = u_f + u_s                                                          (3)
+    u_f = −S₂ᵀ K_v (θ̇ − S₂ q̇)                                               (4)
+    w(s) = λ₁ tanh(−s/χ₁ + χ₂) + λ₂                                          (40)
+    q̇_r = q̇_d − C_d⁻¹K_d (q − q_d) + C_d⁻¹ τ_e / w(s)                       (44)
+    z   = q̇ − q̇_r                                                            (43)
+    u_s = −K_z z + S₂ᵀ Y(q̇)ζ̂ − τ_e − k_g sat(z/φ) + (M + B̄) q̈_r + C q̇_r + g  (45)
+
+Sign of friction: the paper writes the disturbance as +S₂ᵀτ_f in (1) and compensates with −S₂ᵀτ̂_f;
+its fitted ζ (Table 8) is a torque *along* the motion, i.e. τ_f = −Y(q̇)ζ. We keep ζ in the paper's
+sign, so compensation adds +S₂ᵀY(q̇)ζ̂.
+
+Choices the paper leaves open (docs/control.md):
+* (45) reads (M + B̄)q̇_r; the Slotine-Li form it follows, and the closed loop of the Appendix,
+  need q̈_r = q̈_d − C_d⁻¹K_d(q̇ − q̇_d) (+ the τ̇_e/w term, dropped: τ_e is measured, noisy, and
+  differentiating it would inject its noise at full gain).
+* sgn(z) is replaced by tanh(z/φ) (boundary layer φ = ``z_boundary``) to avoid chattering.
+* sgn(q̇) in Y(q̇) is tanh(q̇/v_ε) with v_ε = ``friction_v_eps`` for the same reason.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from exoapp.config import ControllerConfig, SeaConfig
+from exoapp.errors import ConfigError
+from exoapp.robot.dynamics import Dynamics
+
+Vec = NDArray[np.float64]
+
+
+def weighting(s: float, cfg: ControllerConfig) -> float:
+    """w(s), eq. (40): 2.0 at s = 0 with the paper's values, falling to 1.0 for a large score."""
+    return cfg.lambda1 * math.tanh(-s / cfg.chi1 + cfg.chi2) + cfg.lambda2
+
+
+@dataclass(frozen=True)
+class FrictionModel:
+    """ζ̂ of eq. (39) for joints 3-5: ā (N·m), b̄ (N·m·s/rad), c̄ (N·m·s²/rad²), along the motion."""
+
+    abar: tuple[float, float, float]
+    bbar: tuple[float, float, float]
+    cbar: tuple[float, float, float]
+    v_eps: float = 0.02  # rad/s, width of the smooth sign
+
+    def torque(self, v: Vec, out: Vec) -> Vec:
+        """Y(q̇)ζ̂ (N·m along q̇), with tanh(v/v_ε) in place of sgn(v)."""
+        av = np.abs(v)
+        out[:] = (np.asarray(self.abar) + np.asarray(self.bbar) * av + np.asarray(self.cbar) * av * av)
+        out *= np.tanh(v / self.v_eps)
+        return out
+
+    @classmethod
+    def load(cls, path: Path) -> FrictionModel:
+        """Read the TOML written by ``exoapp calibrate friction``."""
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+            fr = data["friction"]
+            vals = [tuple(float(x) for x in fr[k]) for k in ("abar", "bbar", "cbar")]
+        except FileNotFoundError:
+            raise ConfigError("controller.friction_file", "not found", source=str(path),
+                              hint="run `exoapp calibrate friction --out FILE` first") from None
+        except (OSError, tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
+            raise ConfigError("controller.friction_file", f"not a friction calibration: {e}",
+                              source=str(path), hint="rerun `exoapp calibrate friction`") from None
+        if any(len(v) != 3 or not all(math.isfinite(x) for x in v) for v in vals):
+            raise ConfigError("friction", "expected 3 finite values each for abar, bbar, cbar",
+                              source=str(path))
+        return cls(vals[0], vals[1], vals[2])  # type: ignore[arg-type]
+
+
+class ImpedanceController:
+    """u = u_f + u_s for the five active joints. ``step`` writes into preallocated buffers."""
+
+    def __init__(self, cfg: ControllerConfig, dyn: Dynamics, sea: SeaConfig,
+                 friction: FrictionModel | None = None) -> None:
+        self.cfg = cfg
+        self.dyn = dyn
+        self.friction = friction
+        self.C_d = np.asarray(cfg.C_d)
+        self.K_d = np.asarray(cfg.K_d)
+        self.K_v = np.asarray(cfg.K_v)
+        self.K_z = np.asarray(cfg.K_z)
+        self.Bbar = np.zeros((5, 5))
+        self.Bbar[2:, 2:] = np.diag(sea.rotor_inertia_kgm2)  # B̄ = S₂ᵀ B S₂
+        self.KdCd = self.K_d / self.C_d
+        self.z = np.zeros(5)
+        self.qd_r = np.zeros(5)
+        self.qdd_r = np.zeros(5)
+        self.u = np.zeros(5)
+        self.u_s = np.zeros(5)
+        self.u_f = np.zeros(3)
+        self.tau_f_hat = np.zeros(3)
+        self.w = weighting(0.0, cfg)
+
+    def step(self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec,
+             s: float = 0.0) -> Vec:
+        """One control update; returns u (N·m), joint torque for 1-2 and motor torque for 3-5."""
+        cfg = self.cfg
+        w = self.w = weighting(s, cfg)
+        e = q - q_d
+        ed = qd - qd_d
+        qd_r = self.qd_r
+        np.subtract(qd_d, self.KdCd * e, out=qd_r)
+        qd_r += tau_e / (w * self.C_d)  # (44)
+        np.subtract(qd, qd_r, out=self.z)  # (43)
+        np.subtract(qdd_d, self.KdCd * ed, out=self.qdd_r)
+        M = self.dyn.mass_matrix(q)
+        C = self.dyn.coriolis_matrix(q, qd)
+        g = self.dyn.gravity(q)
+        u_s = self.u_s
+        u_s[:] = (M + self.Bbar) @ self.qdd_r + C @ qd_r + g - tau_e - self.K_z * self.z
+        u_s -= cfg.k_g * np.tanh(self.z / cfg.z_boundary)
+        if self.friction is not None:
+            u_s[2:] += self.friction.torque(qd[2:], self.tau_f_hat)
+        np.multiply(-self.K_v, thetad - qd[2:], out=self.u_f)  # (4)
+        self.u[:] = u_s
+        self.u[2:] += self.u_f
+        return self.u

@@ -1,0 +1,77 @@
+"""The training-mode plugin interface.
+
+A mode turns the latest sensors into this tick's reference. It is found through the ``exoapp.modes``
+entry-point group, entered once, stepped every tick inside the 1 kHz task, and exited in ``finally``.
+``step`` must be cheap and must not block: slow work (prediction, planning) belongs to workers that
+the mode registers in ``enter`` and whose results it reads by reference swap.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from exoapp.backends.base import Sensors
+from exoapp.config import AppConfig
+from exoapp.robot.dynamics import Dynamics
+
+Vec = NDArray[np.float64]
+
+
+@dataclass
+class Reference:
+    """What a mode hands the controller each tick (rad, rad/s, rad/s²; joints 1-5)."""
+
+    q_r: Vec = field(default_factory=lambda: np.zeros(5))  # the mode's reference, before refinement
+    q_d: Vec = field(default_factory=lambda: np.zeros(5))  # desired position for the controller
+    qd_d: Vec = field(default_factory=lambda: np.zeros(5))
+    qdd_d: Vec = field(default_factory=lambda: np.zeros(5))
+    anomaly_score: float = 0.0  # latest s for w(s); 0 where no detector runs
+    transparent: bool = False  # True: the controller runs the transparent law, eqs. (47)-(48)
+
+
+@dataclass
+class Worker:
+    """Slow work beside the control task: ``fn`` runs every ``period_s`` (thread in real time,
+    inline at its period in sim time under --fast, so that runs stay deterministic)."""
+
+    name: str
+    period_s: float
+    fn: Callable[[float], None]  # called with the current control time
+
+
+@dataclass
+class ModeContext:
+    cfg: AppConfig
+    dynamics: Dynamics
+    dt_s: float
+    sensors: Sensors  # the first snapshot (q at enter)
+    scenario: dict[str, Any]
+    options: dict[str, Any]  # the mode's own validated options
+    rng: np.random.Generator
+    log_event: Callable[..., None]  # (kind, message, **extra)
+    add_worker: Callable[[Worker], None]
+
+
+class Mode(ABC):
+    """Base class of training modes; subclasses set ``name`` and ``summary``."""
+
+    name: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+
+    @abstractmethod
+    def enter(self, ctx: ModeContext) -> None:
+        """Prepare; called once before the first tick, with the robot enabled and at rest."""
+
+    @abstractmethod
+    def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
+        """Fill ``ref`` for this tick (in place). Runs inside the 1 kHz task: no I/O, no blocking."""
+
+    def exit(self) -> dict[str, Any]:
+        """Clean up; return figures for summary.json (e.g. mode-specific tracking errors)."""
+        return {}

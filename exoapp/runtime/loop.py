@@ -1,0 +1,215 @@
+"""The fixed-rate control task.
+
+One tick (no file or network I/O, no logging; events go to a deque that the recorder drains)::
+
+    wait for deadline k (absolute)  -> lateness
+    sensors = backend.read()
+    mode.step(...)                  -> reference q_r, q_d, q̇_d, q̈_d, s
+    u = controller.step(...)        -> eqs. (3), (4), (45)
+    cmd = safety.apply(...)         -> clamp / stop / hold
+    backend.write(cmd)
+    ring <- every signal of the tick
+
+The loop ends with a safe stop: at the planned end (early enough that the stop fits inside the
+session's duration), on a stop request (Ctrl-C, SIGTERM, operator), or on a safety stop; it then
+keeps ticking until the safety layer reports done, and disables the drives.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from exoapp.backends.base import Backend, DriveMode
+from exoapp.control.impedance import ImpedanceController
+from exoapp.control.safety import Safety, State
+from exoapp.modes.base import Mode, Reference, Worker
+from exoapp.runtime.clock import Clock
+from exoapp.runtime.ring import RingBuffer
+from exoapp.runtime.signals import TickRecord
+
+
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    missed: int = 0  # ticks late by more than half a period
+    late_max_s: float = 0.0
+    stopped_by: str = ""
+    worker_errors: dict[str, str] = field(default_factory=dict)
+
+
+class EventQueue:
+    """Events raised inside the tick, drained by the recorder thread (deque ops are atomic)."""
+
+    def __init__(self, clock_t: Callable[[], float], tick: Callable[[], int]) -> None:
+        self.q: collections.deque[tuple[float, int, str, str, dict[str, Any]]] = collections.deque()
+        self._t = clock_t
+        self._tick = tick
+
+    def __call__(self, kind: str, message: str, **extra: Any) -> None:
+        self.q.append((self._t(), self._tick(), kind, message, extra))
+
+    def drain(self) -> list[tuple[float, int, str, str, dict[str, Any]]]:
+        out = []
+        while self.q:
+            out.append(self.q.popleft())
+        return out
+
+
+class ControlLoop:
+    def __init__(self, *, backend: Backend, mode: Mode, controller: ImpedanceController,
+                 safety: Safety, clock: Clock, dt_s: float, ring: RingBuffer,
+                 events: EventQueue, stop_time_s: float) -> None:
+        self.backend = backend
+        self.mode = mode
+        self.ctrl = controller
+        self.safety = safety
+        self.clock = clock
+        self.dt = dt_s
+        self.ring = ring
+        self.events = events
+        self.stop_time_s = stop_time_s  # how long a safe stop takes (ramp + release)
+        self.workers: list[Worker] = []
+        self.stop_event = threading.Event()
+        self.stats = LoopStats()
+        self.rec = TickRecord()
+        self.ref = Reference()
+        self.tick = 0
+        self.t = 0.0
+        self._truth = backend.truth()
+        self._threads: list[threading.Thread] = []
+
+    # ---------------------------------------------------------------- workers
+    def add_worker(self, w: Worker) -> None:
+        self.workers.append(w)
+
+    def _start_worker_threads(self) -> None:
+        for w in self.workers:
+            th = threading.Thread(target=self._worker_thread, args=(w,), name=f"exoapp-{w.name}",
+                                  daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def _worker_thread(self, w: Worker) -> None:
+        nxt = time.perf_counter()
+        while not self.stop_event.is_set() and self.safety.state != State.ESTOPPED:
+            try:
+                w.fn(self.t)
+            except Exception as e:  # a failed worker must stop the robot, not vanish
+                self._worker_failed(w, e)
+                return
+            nxt += w.period_s
+            delay = nxt - time.perf_counter()
+            if delay > 0:
+                self.stop_event.wait(delay)
+            else:
+                nxt = time.perf_counter()  # a worker may slip; the control task may not
+
+    def _worker_failed(self, w: Worker, e: BaseException) -> None:
+        msg = f"{type(e).__name__}: {e}"
+        self.stats.worker_errors[w.name] = msg
+        from exoapp.control.safety import Flag
+
+        self.safety.request_stop(f"worker {w.name} failed: {msg}", Flag.MODE_FAULT)
+
+    # ---------------------------------------------------------------- the loop
+    def run(self, duration_s: float, *, backpressure: bool = False) -> LoopStats:
+        """Tick until the session's end (``duration_s`` ticks' worth) or a completed safe stop."""
+        clock, dt, rec, ref = self.clock, self.dt, self.rec, self.ref
+        n_total = round(duration_s / dt)
+        n_stop = max(0, n_total - round(self.stop_time_s / dt))
+        realtime = clock.realtime
+        if realtime:
+            self._start_worker_threads()
+        next_due = [0.0] * len(self.workers)
+        perf = time.perf_counter
+        t0 = clock.now()
+        k = 0
+        half = 0.5 * dt
+        try:
+            while k < n_total:
+                deadline = t0 + k * dt
+                clock.sleep_until(deadline)
+                wake = clock.now()
+                w0 = perf()
+                late = wake - deadline
+                self.tick = k
+                self.t = t = k * dt
+                if k >= n_stop or self.stop_event.is_set():
+                    self.safety.request_stop("end of session" if k >= n_stop else "stop requested")
+                if self.safety.state == State.STOPPED:
+                    self.safety.release()  # any stop ends the session: lower the arm, then finish
+                if not realtime:
+                    for i, w in enumerate(self.workers):
+                        if t >= next_due[i]:
+                            next_due[i] = t + w.period_s
+                            try:
+                                w.fn(t)
+                            except Exception as e:
+                                self._worker_failed(w, e)
+                                next_due[i] = float("inf")
+                s = self.backend.read()
+                try:
+                    self.mode.step(t, s, ref)
+                except Exception as e:  # the mode is a plugin: its failure stops the robot safely
+                    from exoapp.control.safety import Flag
+
+                    self.safety.request_stop(f"mode step failed: {type(e).__name__}: {e}",
+                                             Flag.MODE_FAULT)
+                u = self.ctrl.step(s.q, s.qd, s.thetad, s.tau_e, ref.q_d,
+                                   ref.qd_d, ref.qdd_d, ref.anomaly_score)
+                cmd = self.safety.apply(t, s, u)
+                self.backend.write(cmd)
+                # ---- record
+                rec.set("t", wake - t0 if realtime else t)
+                rec.set("tick", k)
+                rec.q[:] = s.q
+                rec.qd[:] = s.qd
+                rec.theta[:] = s.theta
+                rec.thetad[:] = s.thetad
+                rec.tau_s[:] = s.tau_s
+                rec.tau_j[:] = s.tau_j
+                rec.tau_e[:] = s.tau_e
+                rec.q_h[:] = s.q_h
+                rec.q_r[:] = ref.q_r
+                rec.q_d[:] = ref.q_d
+                rec.qd_d[:] = ref.qd_d
+                rec.z[:] = self.ctrl.z
+                rec.u[:] = cmd.u if cmd.mode == DriveMode.TORQUE else 0.0
+                rec.set("anomaly_score", ref.anomaly_score)
+                rec.set("w", self.ctrl.w)
+                rec.set("late_s", late)
+                overrun = late > half
+                rec.set("overrun", 1.0 if overrun else 0.0)
+                rec.set("safety_state", int(self.safety.state))
+                rec.set("safety_flags", int(self.safety.flags))
+                rec.set("label_anomaly", 1.0 if self._truth and self._truth["label_anomaly"] else 0.0)
+                if overrun:
+                    self.stats.missed += 1
+                self.stats.late_max_s = max(self.stats.late_max_s, late)
+                rec.set("tick_s", perf() - w0)
+                if backpressure:
+                    while self.ring.free() == 0 and not self.stop_event.is_set():
+                        time.sleep(0.001)
+                self.ring.push(rec.row)
+                k += 1
+                # A planned end ticks on (drives released) to the full duration; an early stop
+                # (safety, Ctrl-C, SIGTERM) ends the session as soon as the arm is down.
+                if self.safety.done and k < n_stop:
+                    break
+        finally:
+            self.stop_event.set()
+            self.stats.ticks = k
+            self.stats.stopped_by = self.safety.stop_reason
+            try:
+                self.backend.disable()
+            finally:
+                for th in self._threads:
+                    th.join(timeout=1.0)
+        return self.stats

@@ -1,0 +1,203 @@
+"""Run one session: build everything from the config, tick, record, stop safely, summarise.
+
+This is the library function behind ``exoapp run``; everything the CLI does can be done from here.
+Thread layout (docs/runtime.md): the control task runs in a dedicated thread; the calling (main)
+thread drains the ring buffer and events into the session files, drives the progress display and
+handles Ctrl-C/SIGTERM. In ``--realtime`` each worker (planner, inference) is a thread of its own; in
+``--fast`` workers run inline at their period in simulated time so a seed gives the same run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exoapp.backends.base import Backend
+from exoapp.backends.sim.scenario import Scenario, default_scenario, load_scenario
+from exoapp.config import AppConfig, load_config, to_dict
+from exoapp.control.impedance import FrictionModel, ImpedanceController
+from exoapp.control.safety import Safety, SafetyLimits
+from exoapp.errors import ExoappError
+from exoapp.modes.base import ModeContext
+from exoapp.modes.registry import load_mode
+from exoapp.robot.dynamics import Dynamics
+from exoapp.robot.urdf import generate_urdf
+from exoapp.runtime.clock import SimClock, WallClock
+from exoapp.runtime.loop import ControlLoop, EventQueue
+from exoapp.runtime.ring import RingBuffer
+from exoapp.runtime.signals import N_COLUMNS
+from exoapp.sessions.recorder import SessionWriter
+
+
+@dataclass
+class RunOptions:
+    mode: str = "hold"
+    backend: str = "sim"
+    duration_s: float | None = None  # s; None: the scenario's duration_s
+    seed: int = 0
+    scenario: Path | None = None
+    realtime: bool = False
+    sessions_dir: Path = Path("sessions")
+    gui: bool = False
+    config: Path | None = None
+    mode_options: dict[str, Any] = field(default_factory=dict)
+    overrides: dict[str, Any] = field(default_factory=dict)  # config overrides, nested dict
+
+
+Progress = Callable[[float, float], None]  # (control time s, duration s)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: Callable[[str], None], estop: Callable[[str], None]) -> Iterator[None]:
+    """SIGTERM and the first SIGINT ask for a safe stop; a second SIGINT is an emergency stop."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    count = {"int": 0}
+
+    def on_int(signum: int, frame: Any) -> None:
+        count["int"] += 1
+        if count["int"] == 1:
+            stop("Ctrl-C")
+        else:
+            estop("second Ctrl-C")
+
+    def on_term(signum: int, frame: Any) -> None:
+        stop("SIGTERM")
+
+    old_int = signal.signal(signal.SIGINT, on_int)
+    old_term = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+@contextlib.contextmanager
+def _switch_interval(seconds: float, enabled: bool) -> Iterator[None]:
+    """A shorter GIL switch interval bounds how long another thread can hold the control task."""
+    old = sys.getswitchinterval()
+    if enabled:
+        sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
+
+
+def open_backend(opts: RunOptions, cfg: AppConfig, scenario: Scenario, rng_seed: int,
+                 q0: np.ndarray) -> Backend:
+    if opts.backend == "sim":
+        from exoapp.backends.sim.backend import SimBackend
+        world = scenario.make_world(cfg, np.random.default_rng(rng_seed + 1))
+        return SimBackend(cfg, world=world, q0=q0, seed=rng_seed)
+    raise ExoappError(f"backend {opts.backend!r} is not available",
+                      hint="use --backend sim (the CAN backend has its own issue)")
+
+
+def build_controller(cfg: AppConfig, dyn: Dynamics) -> ImpedanceController:
+    friction = FrictionModel.load(Path(cfg.controller.friction_file)) if cfg.controller.friction_file \
+        else None
+    return ImpedanceController(cfg.controller, dyn, cfg.sea, friction)
+
+
+def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
+    """Run a session and return its folder. Raises ExoappError for bad input, before writing."""
+    cfg = load_config(opts.config, {**opts.overrides,
+                                    **({"sim": {"gui": True}} if opts.gui else {})})
+    scenario = load_scenario(opts.scenario) if opts.scenario else default_scenario()
+    cfg = scenario.apply_to(cfg)
+    mode_cls = load_mode(opts.mode)
+    mode = mode_cls()
+    duration_s = scenario.duration_s if opts.duration_s is None else opts.duration_s
+    if not (duration_s > 0 and math.isfinite(duration_s)):
+        raise ExoappError(f"--duration {duration_s}: must be a positive number of seconds")
+    dt = 1.0 / cfg.loop.rate_hz
+    dyn = Dynamics.for_segments(cfg.robot.upper_arm_m, cfg.robot.forearm_m, cfg.robot.joint0_rad)
+    controller = build_controller(cfg, dyn)
+    q0 = scenario.start_pose()
+    limits = SafetyLimits.from_config(cfg)
+    meta = {"mode": opts.mode, "backend": opts.backend, "seed": opts.seed,
+            "clock": "realtime" if opts.realtime else "fast", "rate_hz": cfg.loop.rate_hz,
+            "planned_duration_s": duration_s, "scenario": scenario.name}
+    with open_backend(opts, cfg, scenario, opts.seed, q0) as backend, SessionWriter.create(
+            Path(opts.sessions_dir), opts.mode,
+            urdf_text=generate_urdf(cfg.robot.upper_arm_m, cfg.robot.forearm_m),
+            config=to_dict(cfg), scenario=scenario.to_dict(),
+            meta=meta, rerun=cfg.recorder.rerun,
+            q_limits_rad=(limits.q_min, limits.q_max)) as writer:
+        ring = RingBuffer(int(cfg.recorder.ring_s * cfg.loop.rate_hz), N_COLUMNS)
+        holder: dict[str, ControlLoop] = {}
+        events = EventQueue(lambda: holder["loop"].t if "loop" in holder else 0.0,
+                            lambda: holder["loop"].tick if "loop" in holder else 0)
+        safety = Safety(limits, dyn, dt, events)
+        loop = ControlLoop(backend=backend, mode=mode, controller=controller, safety=safety,
+                           clock=WallClock(cfg.loop.spin_s) if opts.realtime else SimClock(),
+                           dt_s=dt, ring=ring, events=events,
+                           stop_time_s=limits.ramp_s + limits.release_s + 0.05)
+        holder["loop"] = loop
+        backend.enable()
+        ctx = ModeContext(cfg=cfg, dynamics=dyn, dt_s=dt, sensors=backend.read(),
+                          scenario=scenario.to_dict(),
+                          options=opts.mode_options, rng=np.random.default_rng(opts.seed + 2),
+                          log_event=events, add_worker=loop.add_worker)
+        mode.enter(ctx)
+        mode_summary: dict[str, Any] = {}
+        errors: list[BaseException] = []
+
+        def control() -> None:
+            try:
+                loop.run(duration_s, backpressure=not opts.realtime)
+            except BaseException as e:  # surfaced in the main thread after the files are complete
+                errors.append(e)
+                safety.estop(f"control task crashed: {type(e).__name__}: {e}")
+                loop.stop_event.set()
+
+        def flush() -> None:
+            for t, tick, kind, message, extra in events.drain():
+                writer.log_event(t, tick, kind, message, **extra)
+            rows = ring.drain()
+            if len(rows):
+                writer.write_batch(rows)
+
+        thread = threading.Thread(target=control, name="exoapp-control", daemon=True)
+        with _stop_on_signals(lambda why: (events("operator.stop", why), loop.stop_event.set()),
+                              lambda why: safety.estop(why)), \
+                _switch_interval(cfg.loop.switch_interval_s, opts.realtime):
+            wall0 = time.perf_counter()
+            thread.start()
+            period = cfg.recorder.flush_period_s
+            while thread.is_alive():
+                thread.join(timeout=period if opts.realtime else 0.05)
+                flush()
+                if progress is not None:
+                    progress(loop.t, duration_s)
+            flush()
+            wall_s = time.perf_counter() - wall0
+        try:
+            mode_summary = mode.exit()
+        except Exception as e:
+            writer.log_event(loop.t, loop.tick, "mode.exit_failed", f"{type(e).__name__}: {e}")
+        stats = loop.stats
+        writer.close({
+            "stopped_by": stats.stopped_by,
+            "dropped_rows": ring.dropped,
+            "worker_errors": stats.worker_errors,
+            "mode_summary": mode_summary,
+            "wall_s": wall_s,
+            "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
+        })
+        if errors:
+            raise errors[0]
+    return writer.path
