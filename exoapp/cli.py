@@ -12,8 +12,11 @@ import typer
 
 from exoapp.errors import ExoappError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Control software for a dual-mode upper-limb rehabilitation exoskeleton.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Control software for a dual-mode upper-limb rehabilitation exoskeleton.",
+)
 
 
 def _fail(e: ExoappError) -> None:
@@ -41,12 +44,15 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
 def run(
     mode: Annotated[str, typer.Option(help="training mode (see `exoapp modes`)")] = "hold",
     backend: Annotated[str, typer.Option(help="sim (PyBullet) or can")] = "sim",
-    duration: Annotated[float | None, typer.Option(
-        help="session length in seconds, safe stop included (default: the scenario's)")] = None,
+    duration: Annotated[
+        float | None,
+        typer.Option(help="session length in seconds, safe stop included (default: the scenario's)"),
+    ] = None,
     seed: Annotated[int, typer.Option(help="random seed (sensor noise, patient, stream)")] = 0,
     scenario: Annotated[Path | None, typer.Option(help="scenario TOML (docs/scenarios.md)")] = None,
-    realtime: Annotated[bool, typer.Option("--realtime/--fast",
-                                           help="wall-clock 1 kHz, or simulation as fast as it goes")] = False,
+    realtime: Annotated[
+        bool, typer.Option("--realtime/--fast", help="wall-clock 1 kHz, or simulation as fast as it goes")
+    ] = False,
     sessions: Annotated[Path, typer.Option(help="folder for session recordings")] = Path("sessions"),
     gui: Annotated[bool, typer.Option(help="open the PyBullet GUI")] = False,
     config: Annotated[Path | None, typer.Option(help="config TOML (docs/config.md)")] = None,
@@ -59,32 +65,56 @@ def run(
     from exoapp.runtime.session import RunOptions, run_session
 
     try:
-        opts = RunOptions(mode=mode, backend=backend, duration_s=duration, seed=seed, scenario=scenario,
-                          realtime=realtime, sessions_dir=sessions, gui=gui, config=config,
-                          mode_options=_parse_options(option or []))
+        opts = RunOptions(
+            mode=mode,
+            backend=backend,
+            duration_s=duration,
+            seed=seed,
+            scenario=scenario,
+            realtime=realtime,
+            sessions_dir=sessions,
+            gui=gui,
+            config=config,
+            mode_options=_parse_options(option or []),
+        )
         if quiet:
             path = run_session(opts)
         else:
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                          TextColumn("{task.completed:.1f}/{task.total:.1f} s"), TimeRemainingColumn(),
-                          transient=True) as bar:
+            with Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+                TimeRemainingColumn(),
+                transient=True,
+            ) as bar:
                 task = bar.add_task(f"{mode} ({'realtime' if realtime else 'fast'})", total=duration or 1)
-                path = run_session(opts, progress=lambda t, total: bar.update(task, completed=t,
-                                                                               total=total))
+                path = run_session(opts, progress=lambda t, total: bar.update(task, completed=t, total=total))
     except ExoappError as e:
         _fail(e)
         return
     from exoapp.sessions.readers import read_summary
 
     s = read_summary(path)
-    loop = s.get("loop", {})
     typer.echo(f"session: {path}")
-    typer.echo(f"  {s.get('ticks')} ticks, {s.get('duration_s', 0):.2f} s; lateness p99 "
-               f"{loop.get('late_p99_s', 0) * 1e6:.0f} us, missed {loop.get('missed')}; "
-               f"tracking RMSE (deg) {', '.join(f'{x:.2f}' for x in s.get('tracking_rmse_deg', []))}")
+    typer.echo("  " + summary_line(s))
     if s.get("safety_events"):
         typer.echo(f"  safety events: {len(s['safety_events'])} (see events.jsonl)")
     typer.echo(f"  view it: exoapp view {path}")
+
+
+def _fmt(x: Any, scale: float = 1.0, spec: str = ".2f") -> str:
+    return "n/a" if x is None else format(x * scale, spec)
+
+
+def summary_line(s: dict[str, Any]) -> str:
+    """The key figures of a summary.json in one line (missing figures read n/a)."""
+    loop = s.get("loop") or {}
+    rmse = s.get("tracking_rmse_deg") or []
+    return (
+        f"{s.get('ticks')} ticks, {_fmt(s.get('duration_s'))} s; lateness p99 "
+        f"{_fmt(loop.get('late_p99_s'), 1e6, '.0f')} us, missed {loop.get('missed')}; "
+        f"tracking RMSE (deg) {', '.join(_fmt(x) for x in rmse) or 'n/a'}"
+    )
 
 
 @app.command()
@@ -97,8 +127,9 @@ def modes() -> None:
         typer.echo("no modes installed")
     for m in infos:
         if m.error:
-            typer.secho(f"  {m.name:<14} BROKEN  {m.target} ({m.distribution}): {m.error}",
-                        fg=typer.colors.RED)
+            typer.secho(
+                f"  {m.name:<14} BROKEN  {m.target} ({m.distribution}): {m.error}", fg=typer.colors.RED
+            )
         else:
             typer.echo(f"  {m.name:<14} {m.summary}  [{m.target}, {m.distribution}]")
 
@@ -134,7 +165,7 @@ def view(session: Annotated[Path, typer.Argument(help="a session folder")]) -> N
         return
     import subprocess
 
-    subprocess.Popen(cmd)  # noqa: S603  (the viewer is the user's own rerun install)
+    subprocess.Popen(cmd)
     typer.echo(f"opened {rrd} in the Rerun viewer")
 
 

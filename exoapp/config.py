@@ -29,8 +29,15 @@ TABLE3_Q_MAX_DEG = (30.0, 115.0, 30.0, 120.0, 30.0)
 TABLE2_TAU_MAX_NM = (49.0, 49.0, 48.0, 48.0, 48.0)
 
 
-def param(default: Any, unit: str, doc: str, *, lo: float | None = None, hi: float | None = None,
-          lo_open: bool = False) -> Any:
+def param(
+    default: Any,
+    unit: str,
+    doc: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+) -> Any:
     """A config field with its unit, purpose and allowed range (checked element-wise)."""
     meta = {"unit": unit, "doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open}
     if isinstance(default, (list, tuple)):
@@ -44,39 +51,51 @@ class LoopConfig:
     rate_hz: float = param(1000.0, "Hz", "control-task rate (the paper runs at 1 kHz)", lo=50, hi=4000)
     spin_s: float = param(200e-6, "s", "sleep until this long before a deadline, then spin", lo=0, hi=2e-3)
     switch_interval_s: float = param(
-        2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)",
-        lo=1e-5, hi=5e-3)
+        2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)", lo=1e-5, hi=5e-3
+    )
 
 
 @dataclass(frozen=True)
 class RobotConfig:
     upper_arm_m: float = param(0.30, "m", "upper-arm segment length (shoulder to elbow)", lo=0.22, hi=0.42)
     forearm_m: float = param(0.26, "m", "forearm segment length (elbow to wrist)", lo=0.18, hi=0.58)
-    joint0_rad: float = param(0.0, "rad", "setting of the passive joint 0 (locked in the model)",
-                              lo=-0.35, hi=0.35)
-    q_min_deg: tuple[float, ...] = param(TABLE3_Q_MIN_DEG, "deg", "session lower range, joints 1-5 "
-                                         "(may only tighten Table 3)")
-    q_max_deg: tuple[float, ...] = param(TABLE3_Q_MAX_DEG, "deg", "session upper range, joints 1-5 "
-                                         "(may only tighten Table 3)")
-    tau_max_Nm: tuple[float, ...] = param(TABLE2_TAU_MAX_NM, "N·m", "torque saturation, joints 1-5 "
-                                          "(may only tighten Table 2)", lo=0, lo_open=True)
-    qd_max_rad_s: tuple[float, ...] = param((2.0, 2.0, 2.5, 2.5, 3.0), "rad/s",
-                                            "joint velocity limit, joints 1-5", lo=0, lo_open=True)
+    joint0_rad: float = param(
+        0.0, "rad", "setting of the passive joint 0 (locked in the model)", lo=-0.35, hi=0.35
+    )
+    q_min_deg: tuple[float, ...] = param(
+        TABLE3_Q_MIN_DEG, "deg", "session lower range, joints 1-5 (may only tighten Table 3)"
+    )
+    q_max_deg: tuple[float, ...] = param(
+        TABLE3_Q_MAX_DEG, "deg", "session upper range, joints 1-5 (may only tighten Table 3)"
+    )
+    tau_max_Nm: tuple[float, ...] = param(
+        TABLE2_TAU_MAX_NM,
+        "N·m",
+        "torque saturation, joints 1-5 (may only tighten Table 2)",
+        lo=0,
+        lo_open=True,
+    )
+    qd_max_rad_s: tuple[float, ...] = param(
+        (2.0, 2.0, 2.5, 2.5, 3.0), "rad/s", "joint velocity limit, joints 1-5", lo=0, lo_open=True
+    )
 
 
 @dataclass(frozen=True)
 class SeaConfig:
     """Series elastic actuators of joints 3-5, eqs. (1)-(2)."""
 
-    stiffness_Nm_rad: tuple[float, ...] = param((300.0, 300.0, 150.0), "N·m/rad",
-                                                "spring stiffness K", lo=1.0, hi=1e5)
-    rotor_inertia_kgm2: tuple[float, ...] = param((0.030, 0.030, 0.015), "kg·m²",
-                                                  "motor-side inertia B at the output", lo=0, lo_open=True)
-    motor_tau_max_Nm: tuple[float, ...] = param((48.0, 48.0, 48.0), "N·m",
-                                                "AK80-64 output torque limit", lo=0, lo_open=True)
-    motor_speed_max_rad_s: tuple[float, ...] = param((8.0, 8.0, 8.0), "rad/s",
-                                                     "AK80-64 output speed limit (MIT-mode range)",
-                                                     lo=0, lo_open=True)
+    stiffness_Nm_rad: tuple[float, ...] = param(
+        (300.0, 300.0, 150.0), "N·m/rad", "spring stiffness K", lo=1.0, hi=1e5
+    )
+    rotor_inertia_kgm2: tuple[float, ...] = param(
+        (0.030, 0.030, 0.015), "kg·m²", "motor-side inertia B at the output", lo=0, lo_open=True
+    )
+    motor_tau_max_Nm: tuple[float, ...] = param(
+        (48.0, 48.0, 48.0), "N·m", "AK80-64 output torque limit", lo=0, lo_open=True
+    )
+    motor_speed_max_rad_s: tuple[float, ...] = param(
+        (8.0, 8.0, 8.0), "rad/s", "AK80-64 output speed limit (MIT-mode range)", lo=0, lo_open=True
+    )
 
 
 @dataclass(frozen=True)
@@ -117,12 +136,14 @@ class SimConfig:
 class ControllerConfig:
     """Variable-impedance controller, eqs. (3), (4), (40)-(45); defaults from the paper's Results."""
 
-    C_d: tuple[float, ...] = param((10.0,) * 5, "N·m·s/rad", "desired damping C_d (diagonal)", lo=0,
-                                   lo_open=True)
+    C_d: tuple[float, ...] = param(
+        (10.0,) * 5, "N·m·s/rad", "desired damping C_d (diagonal)", lo=0, lo_open=True
+    )
     K_d: tuple[float, ...] = param((50.0,) * 5, "N·m/rad", "desired stiffness K_d (diagonal)", lo=0)
     K_v: tuple[float, ...] = param((1.1,) * 3, "N·m·s/rad", "fast-term gain K_v, eq. (4)", lo=0)
-    K_z: tuple[float, ...] = param((1.5, 0.6, 0.7, 4.0, 1.8), "N·m·s/rad", "slow-term gain K_z, eq. (45)",
-                                   lo=0, lo_open=True)
+    K_z: tuple[float, ...] = param(
+        (1.5, 0.6, 0.7, 4.0, 1.8), "N·m·s/rad", "slow-term gain K_z, eq. (45)", lo=0, lo_open=True
+    )
     k_g: float = param(0.2, "N·m", "robust term k_g·sgn(z), eq. (45)", lo=0)
     z_boundary: float = param(0.02, "rad/s", "boundary layer replacing sgn(z) by tanh(z/φ)", lo=1e-6)
     lambda1: float = param(0.5, "-", "w(s) range λ1, eq. (40)", lo=0)
@@ -137,6 +158,14 @@ class RecorderConfig:
     flush_period_s: float = param(0.5, "s", "ring buffer -> Parquet/Rerun flush period", lo=0.02, hi=1.0)
     ring_s: float = param(8.0, "s", "ring-buffer capacity in seconds of ticks", lo=1.0, hi=120)
     rerun: bool = param(True, "-", "write recording.rrd")
+    rerun_rate_hz: float = param(
+        200.0,
+        "Hz",
+        "signal rate in recording.rrd (signals.parquet always has "
+        "every tick); 1 kHz costs about 90 MB a minute",
+        lo=1.0,
+        hi=4000.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -148,29 +177,50 @@ class AppConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
 
-    def check(self) -> None:
+    def check(self, source: str = "") -> None:
         """Cross-field checks: limits only tighten the robot's own (Tables 2 and 3)."""
         r = self.robot
         for i in range(5):
             lo, hi = r.q_min_deg[i], r.q_max_deg[i]
             if lo >= hi:
-                raise ConfigError("robot.q_min_deg", f"joint {i + 1}: min {lo} >= max {hi} (inverted limits)")
+                raise ConfigError(
+                    "robot.q_min_deg", f"joint {i + 1}: min {lo} >= max {hi} (inverted limits)", source=source
+                )
             if lo < TABLE3_Q_MIN_DEG[i] or hi > TABLE3_Q_MAX_DEG[i]:
                 raise ConfigError(
                     "robot.q_min_deg" if lo < TABLE3_Q_MIN_DEG[i] else "robot.q_max_deg",
                     f"joint {i + 1}: [{lo}, {hi}] deg widens Table 3's "
                     f"[{TABLE3_Q_MIN_DEG[i]}, {TABLE3_Q_MAX_DEG[i]}]",
-                    hint="session limits may only tighten the robot's range")
+                    source=source,
+                    hint="session limits may only tighten the robot's range",
+                )
             if r.tau_max_Nm[i] > TABLE2_TAU_MAX_NM[i]:
-                raise ConfigError("robot.tau_max_Nm", f"joint {i + 1}: {r.tau_max_Nm[i]} N·m exceeds "
-                                  f"Table 2's {TABLE2_TAU_MAX_NM[i]} N·m",
-                                  hint="torque limits may only tighten the robot's own")
+                raise ConfigError(
+                    "robot.tau_max_Nm",
+                    f"joint {i + 1}: {r.tau_max_Nm[i]} N·m exceeds Table 2's {TABLE2_TAU_MAX_NM[i]} N·m",
+                    source=source,
+                    hint="torque limits may only tighten the robot's own",
+                )
 
 
 _LENGTHS = {  # expected lengths of tuple fields, by field name
-    "q_min_deg": 5, "q_max_deg": 5, "tau_max_Nm": 5, "qd_max_rad_s": 5, "tau_e_bias_Nm": 5,
-    "C_d": 5, "K_d": 5, "K_z": 5, "K_v": 3, "stiffness_Nm_rad": 3, "rotor_inertia_kgm2": 3,
-    "motor_tau_max_Nm": 3, "motor_speed_max_rad_s": 3, "a_Nm": 3, "b_Nm": 3, "c_s_rad": 3, "d_Nms_rad": 3,
+    "q_min_deg": 5,
+    "q_max_deg": 5,
+    "tau_max_Nm": 5,
+    "qd_max_rad_s": 5,
+    "tau_e_bias_Nm": 5,
+    "C_d": 5,
+    "K_d": 5,
+    "K_z": 5,
+    "K_v": 3,
+    "stiffness_Nm_rad": 3,
+    "rotor_inertia_kgm2": 3,
+    "motor_tau_max_Nm": 3,
+    "motor_speed_max_rad_s": 3,
+    "a_Nm": 3,
+    "b_Nm": 3,
+    "c_s_rad": 3,
+    "d_Nms_rad": 3,
 }
 
 
@@ -239,13 +289,15 @@ def from_dict(cls: type[T], data: dict[str, Any], *, prefix: str = "", source: s
 
 def to_dict(obj: Any) -> dict[str, Any]:
     """The dataclass as a plain dict, ready for TOML (tuples become lists)."""
+
     def conv(x: Any) -> Any:
         if dataclasses.is_dataclass(x):
             return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
         if isinstance(x, tuple):
             return [conv(v) for v in x]
         return x
-    return conv(obj)  # type: ignore[no-any-return]
+
+    return conv(obj)
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -259,8 +311,9 @@ def read_toml(path: Path) -> dict[str, Any]:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError("file", f"invalid TOML: {e}", source=str(path),
-                          hint="see docs/config.md for the format") from None
+        raise ConfigError(
+            "file", f"invalid TOML: {e}", source=str(path), hint="see docs/config.md for the format"
+        ) from None
 
 
 def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> AppConfig:
@@ -268,8 +321,9 @@ def load_config(path: Path | None = None, overrides: dict[str, Any] | None = Non
     data: dict[str, Any] = read_toml(path) if path else {}
     if overrides:
         data = _merge(data, overrides)
-    cfg = from_dict(AppConfig, data, source=str(path) if path else "")
-    cfg.check()
+    source = str(path) if path else ""
+    cfg = from_dict(AppConfig, data, source=source)
+    cfg.check(source)
     return cfg
 
 

@@ -37,7 +37,7 @@ class BackendError(ExoappError):
     """The backend (simulation or hardware) failed or reported a fault."""
 
 
-class SensorFault(BackendError):
+class SensorFaultError(BackendError):
     """A sensor value is stale, frozen, jumping or not finite."""
 
 

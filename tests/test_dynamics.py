@@ -24,13 +24,16 @@ def _pybullet(text: str) -> tuple[int, int, list[int]]:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "exo.urdf"
         path.write_text(text)
-        body = p.loadURDF(str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
-                          physicsClientId=cid)
+        body = p.loadURDF(
+            str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid
+        )
     for j in range(-1, p.getNumJoints(body, physicsClientId=cid)):
         p.changeDynamics(body, j, linearDamping=0, angularDamping=0, jointDamping=0, physicsClientId=cid)
     p.setGravity(0, 0, -9.81, physicsClientId=cid)
-    names = [p.getJointInfo(body, j, physicsClientId=cid)[1].decode()
-             for j in range(p.getNumJoints(body, physicsClientId=cid))]
+    names = [
+        p.getJointInfo(body, j, physicsClientId=cid)[1].decode()
+        for j in range(p.getNumJoints(body, physicsClientId=cid))
+    ]
     return cid, body, [names.index(n) for n in JOINT_NAMES]
 
 
@@ -53,8 +56,9 @@ def test_pinocchio_matches_pybullet(upper: float, forearm: float) -> None:
             M_pb = np.array(p.calculateMassMatrix(body, q.tolist(), physicsClientId=cid))
             np.testing.assert_allclose(M_pb, M_pin, atol=1e-8, rtol=0)
             tau_pin = pin.rnea(model, data, q, qd, qdd)
-            tau_pb = np.array(p.calculateInverseDynamics(body, q.tolist(), qd.tolist(), qdd.tolist(),
-                                                         physicsClientId=cid))
+            tau_pb = np.array(
+                p.calculateInverseDynamics(body, q.tolist(), qd.tolist(), qdd.tolist(), physicsClientId=cid)
+            )
             np.testing.assert_allclose(tau_pb, tau_pin, atol=1e-8, rtol=0)
     finally:
         p.disconnect(cid)
@@ -75,11 +79,11 @@ def test_reduced_model_is_the_full_model_with_joint0_locked() -> None:
         M = pin.crba(full, data, q)
         M = np.triu(M) + np.triu(M, 1).T
         np.testing.assert_allclose(dyn.mass_matrix(q5), M[1:, 1:], atol=1e-12)
-        np.testing.assert_allclose(dyn.rnea(q5, qd5, qdd5), pin.rnea(full, data, q, qd, qdd)[1:],
-                                   atol=1e-10)
+        np.testing.assert_allclose(dyn.rnea(q5, qd5, qdd5), pin.rnea(full, data, q, qd, qdd)[1:], atol=1e-10)
         # C q̇ + g from the Coriolis matrix equals the nonlinear effects.
-        np.testing.assert_allclose(dyn.coriolis_matrix(q5, qd5) @ qd5 + dyn.gravity(q5),
-                                   dyn.nle(q5, qd5), atol=1e-10)
+        np.testing.assert_allclose(
+            dyn.coriolis_matrix(q5, qd5) @ qd5 + dyn.gravity(q5), dyn.nle(q5, qd5), atol=1e-10
+        )
 
 
 def test_mass_and_inertias_are_physical() -> None:

@@ -60,9 +60,7 @@ def test_none_patient_is_zero() -> None:
     assert not out.any()
 
 
-def _independent_gravity(
-    q: np.ndarray, mass: float, lu: float, lf: float, j0: float = 0.0
-) -> np.ndarray:
+def _independent_gravity(q: np.ndarray, mass: float, lu: float, lf: float, j0: float = 0.0) -> np.ndarray:
     """∂V/∂q by central differences of the potential of the arm's two segments, from rotations
     written out here (not pinocchio's)."""
 
@@ -101,22 +99,16 @@ def _independent_gravity(
     return g
 
 
-@pytest.mark.parametrize(
-    ("mass", "lu", "lf", "j0"), [(70.0, 0.30, 0.26, 0.0), (95.0, 0.36, 0.30, 0.2)]
-)
+@pytest.mark.parametrize(("mass", "lu", "lf", "j0"), [(70.0, 0.30, 0.26, 0.0), (95.0, 0.36, 0.30, 0.2)])
 def test_gravity_matches_potential_energy(mass: float, lu: float, lf: float, j0: float) -> None:
-    cfg = patient_config_from(
-        {"kind": "mild", "body_mass_kg": mass, "upper_arm_m": lu, "forearm_m": lf}
-    )
+    cfg = patient_config_from({"kind": "mild", "body_mass_kg": mass, "upper_arm_m": lu, "forearm_m": lf})
     p = Patient(cfg, HoldMotion(Q0), joint0_rad=j0)
     rng = np.random.default_rng(7)
     lo = np.radians([-90, -45, -30, -5, -30])
     hi = np.radians([30, 115, 30, 120, 30])
     for _ in range(10):
         q = rng.uniform(lo, hi)
-        np.testing.assert_allclose(
-            p.gravity(q), _independent_gravity(q, mass, lu, lf, j0), atol=2e-4
-        )
+        np.testing.assert_allclose(p.gravity(q), _independent_gravity(q, mass, lu, lf, j0), atol=2e-4)
     # Arm horizontal forward (90 deg flexion, straight elbow): the shoulder holds m g x_com.
     q = np.radians([0, 90, 0, 0, 0])
     m_u, m_fh = UPPER_ARM_FRACTION * mass, (FOREARM_FRACTION + HAND_FRACTION) * mass

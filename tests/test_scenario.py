@@ -97,9 +97,7 @@ def test_default_scenario_and_labels() -> None:
     assert lab[(t >= 8.0) & (t < 12.0)].all() and not lab[t < 8.0].any()
     assert s.active_events(9.0) == [0] and s.active_events(19.0) == [1]
     assert check_events_fit(s) == []
-    assert check_events_fit(s, 15.0) == [
-        "events[1] (deviation) starts at 18.0 s, after the run's 15.0 s"
-    ]
+    assert check_events_fit(s, 15.0) == ["events[1] (deviation) starts at 18.0 s, after the run's 15.0 s"]
 
 
 MINIMAL = """
@@ -240,9 +238,7 @@ def test_relative_file_and_ueadl_prefix(tmp_path: Path, monkeypatch: pytest.Monk
     q[:, 3] = 0.5 + 0.3 * np.sin(t)
     (tmp_path / "data").mkdir()
     np.savez(tmp_path / "data" / "trial.npz", t=t, q=q)
-    s = load_scenario(
-        write(tmp_path, "[motion]\nkind = 'ueadl'\nfile = 'data/trial.npz'\nend = 'hold'\n")
-    )
+    s = load_scenario(write(tmp_path, "[motion]\nkind = 'ueadl'\nfile = 'data/trial.npz'\nend = 'hold'\n"))
     assert s.motion.file == str((tmp_path / "data" / "trial.npz").resolve())
     qq, _ = s.make_motion().sample([0.0, 100.0])
     assert qq[1, 3] == pytest.approx(0.5 + 0.3 * math.sin(t[-1]), abs=0.05)
@@ -378,9 +374,7 @@ def test_recorded_motion_loops_and_holds() -> None:
     end, end_v = hold.sample([100.0, 200.0])
     np.testing.assert_array_equal(end[0], end[1])
     np.testing.assert_array_equal(end_v, 0.0)
-    fast = mo.recorded_motion(
-        t, q, start=None, ramp_s=0.0, end="hold", return_s=1.0, time_scale=2.0
-    )
+    fast = mo.recorded_motion(t, q, start=None, ramp_s=0.0, end="hold", return_s=1.0, time_scale=2.0)
     assert fast.duration_s == pytest.approx(t[-1] / 2)
     np.testing.assert_allclose(fast.sample([0.5])[0], hold.sample([1.0])[0], atol=1e-6)
 
@@ -442,9 +436,7 @@ def test_stream_rate_latency_and_convention() -> None:
 
 def test_stream_dropout_window_ages_grow() -> None:
     m = mo.HoldMotion(np.zeros(5))
-    cfg = mo.StreamConfig(
-        rate_hz=100.0, latency_s=0.0, noise_deg=0.0, dropout_windows_s=((1.0, 1.5),)
-    )
+    cfg = mo.StreamConfig(rate_hz=100.0, latency_s=0.0, noise_deg=0.0, dropout_windows_s=((1.0, 1.5),))
     s = mo.MotionStream(m, cfg, np.random.default_rng(0))
     ages = {t: s.read(t)[1] for t in np.round(np.arange(0.9, 1.7, 0.001), 6)}
     assert ages[1.2] == pytest.approx(0.21, abs=1e-6)  # last sample captured at 0.99 s
@@ -459,9 +451,7 @@ def test_stream_random_dropouts_and_noise_are_deterministic() -> None:
 
     def run(step: float, seed: int = 3) -> dict[float, tuple[np.ndarray, float]]:
         s = mo.MotionStream(m, cfg, np.random.default_rng(seed))
-        return {
-            round(t, 6): (s.read(t)[0].copy(), s.read(t)[1]) for t in np.arange(0.05, 20.0, step)
-        }
+        return {round(t, 6): (s.read(t)[0].copy(), s.read(t)[1]) for t in np.arange(0.05, 20.0, step)}
 
     fine = run(0.001)
     coarse = run(0.01)

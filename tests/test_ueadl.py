@@ -151,9 +151,7 @@ def test_load_npz(tmp_path: Path) -> None:
     tr = ueadl.load_npz(tmp_path / "ok.npz")
     np.testing.assert_array_equal(tr.t, t)
     assert tr.outside[-1, 3] and not tr.outside[0].any()
-    assert ueadl.load_npz(tmp_path / "ok.npz", clip=True).q[:, 3].max() == pytest.approx(
-        math.radians(120)
-    )
+    assert ueadl.load_npz(tmp_path / "ok.npz", clip=True).q[:, 3].max() == pytest.approx(math.radians(120))
     bad = {
         "missing.npz": ({"t": t}, "missing array.*q"),
         "shape.npz": ({"t": t, "q": q[:, :4]}, r"q must have shape \(11, 5\)"),

@@ -53,7 +53,7 @@ class FrictionModel:
     def torque(self, v: Vec, out: Vec) -> Vec:
         """Y(q̇)ζ̂ (N·m along q̇), with tanh(v/v_ε) in place of sgn(v)."""
         av = np.abs(v)
-        out[:] = (np.asarray(self.abar) + np.asarray(self.bbar) * av + np.asarray(self.cbar) * av * av)
+        out[:] = np.asarray(self.abar) + np.asarray(self.bbar) * av + np.asarray(self.cbar) * av * av
         out *= np.tanh(v / self.v_eps)
         return out
 
@@ -65,22 +65,32 @@ class FrictionModel:
             fr = data["friction"]
             vals = [tuple(float(x) for x in fr[k]) for k in ("abar", "bbar", "cbar")]
         except FileNotFoundError:
-            raise ConfigError("controller.friction_file", "not found", source=str(path),
-                              hint="run `exoapp calibrate friction --out FILE` first") from None
+            raise ConfigError(
+                "controller.friction_file",
+                "not found",
+                source=str(path),
+                hint="run `exoapp calibrate friction --out FILE` first",
+            ) from None
         except (OSError, tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
-            raise ConfigError("controller.friction_file", f"not a friction calibration: {e}",
-                              source=str(path), hint="rerun `exoapp calibrate friction`") from None
+            raise ConfigError(
+                "controller.friction_file",
+                f"not a friction calibration: {e}",
+                source=str(path),
+                hint="rerun `exoapp calibrate friction`",
+            ) from None
         if any(len(v) != 3 or not all(math.isfinite(x) for x in v) for v in vals):
-            raise ConfigError("friction", "expected 3 finite values each for abar, bbar, cbar",
-                              source=str(path))
+            raise ConfigError(
+                "friction", "expected 3 finite values each for abar, bbar, cbar", source=str(path)
+            )
         return cls(vals[0], vals[1], vals[2])  # type: ignore[arg-type]
 
 
 class ImpedanceController:
     """u = u_f + u_s for the five active joints. ``step`` writes into preallocated buffers."""
 
-    def __init__(self, cfg: ControllerConfig, dyn: Dynamics, sea: SeaConfig,
-                 friction: FrictionModel | None = None) -> None:
+    def __init__(
+        self, cfg: ControllerConfig, dyn: Dynamics, sea: SeaConfig, friction: FrictionModel | None = None
+    ) -> None:
         self.cfg = cfg
         self.dyn = dyn
         self.friction = friction
@@ -100,8 +110,9 @@ class ImpedanceController:
         self.tau_f_hat = np.zeros(3)
         self.w = weighting(0.0, cfg)
 
-    def step(self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec,
-             s: float = 0.0) -> Vec:
+    def step(
+        self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec, s: float = 0.0
+    ) -> Vec:
         """One control update; returns u (N·m), joint torque for 1-2 and motor torque for 3-5."""
         cfg = self.cfg
         w = self.w = weighting(s, cfg)

@@ -51,8 +51,17 @@ class Flag(enum.IntFlag):
     BACKEND_FAULT = 2048
 
 
-STOP_FLAGS = (Flag.ROM | Flag.VELOCITY | Flag.TAU_E | Flag.STALE | Flag.NONFINITE | Flag.STOP_REQUEST
-              | Flag.COLLISION | Flag.MODE_FAULT | Flag.BACKEND_FAULT)
+STOP_FLAGS = (
+    Flag.ROM
+    | Flag.VELOCITY
+    | Flag.TAU_E
+    | Flag.STALE
+    | Flag.NONFINITE
+    | Flag.STOP_REQUEST
+    | Flag.COLLISION
+    | Flag.MODE_FAULT
+    | Flag.BACKEND_FAULT
+)
 
 
 class State(enum.IntEnum):
@@ -82,29 +91,40 @@ class SafetyLimits:
     @classmethod
     def from_config(cls, cfg: AppConfig) -> SafetyLimits:
         r = cfg.robot
-        return cls(q_min=np.radians(r.q_min_deg), q_max=np.radians(r.q_max_deg),
-                   qd_max=np.asarray(r.qd_max_rad_s), tau_max=np.asarray(r.tau_max_Nm),
-                   tau_e_max=np.array([15.0, 15.0, 10.0, 12.0, 6.0]))
+        return cls(
+            q_min=np.radians(r.q_min_deg),
+            q_max=np.radians(r.q_max_deg),
+            qd_max=np.asarray(r.qd_max_rad_s),
+            tau_max=np.asarray(r.tau_max_Nm),
+            tau_e_max=np.array([15.0, 15.0, 10.0, 12.0, 6.0]),
+        )
 
 
 class Safety:
     """Filters every command; call :meth:`apply` once per tick after the controller."""
 
-    def __init__(self, limits: SafetyLimits, dyn: Dynamics, dt_s: float,
-                 log_event: Callable[..., None]) -> None:
+    def __init__(
+        self, limits: SafetyLimits, dyn: Dynamics, dt_s: float, log_event: Callable[..., None]
+    ) -> None:
         self.lim = limits
         self.dyn = dyn
         self.dt = dt_s
         self.log_event = log_event
         self.state = State.OK
-        self.flags = Flag(0)
-        self.latched = Flag(0)  # flags raised since the start, for events
+        self._flags = 0  # this tick's flags (int for speed; see ``flags``)
+        self._stop_flags = 0  # the flag that started the stop, carried on every later tick
+        self._latched = 0  # flags raised since the start: each is an event once
         self.stop_reason = ""
         self._alpha = 1.0  # weight of the active command while stopping
         self._release = 1.0
         self._releasing = False
         self._hold = np.zeros(5)
         self._wall = np.zeros(5)
+        self._wall_on = False
+        self._out = np.zeros(5)
+        self._dist = np.zeros(5)
+        self._soft_lo = limits.q_min + limits.soft_margin
+        self._soft_hi = limits.q_max - limits.soft_margin
         self.cmd = Command()
 
     # -------------------------------------------------------------- requests
@@ -112,7 +132,7 @@ class Safety:
         """Begin a safe stop (idempotent). Called from the tick or from another thread."""
         if self.state in (State.STOPPING, State.STOPPED, State.ESTOPPED):
             return
-        self.flags |= flag
+        self._stop_flags |= int(flag)
         self.stop_reason = reason
         self.state = State.STOPPING
         self._raise(flag, reason)
@@ -130,107 +150,148 @@ class Safety:
 
     @property
     def done(self) -> bool:
-        """Stopped and (if releasing) torque fully ramped down."""
+        """Stopped and torque fully ramped down (or emergency-stopped)."""
         return self.state == State.ESTOPPED or (
-            self.state == State.STOPPED and self._releasing and self._release <= 0.0)
+            self.state == State.STOPPED and self._releasing and self._release <= 0.0
+        )
+
+    @property
+    def flag_bits(self) -> int:
+        """``flags`` as a plain int (for the per-tick record)."""
+        return self._flags
+
+    @property
+    def flags(self) -> Flag:
+        """The flags raised this tick (plus the stop request that started a stop)."""
+        return Flag(self._flags)
 
     def _raise(self, flag: Flag, message: str, **extra: float) -> None:
-        if not (self.latched & flag):
-            self.latched |= flag
-            self.log_event(f"safety.{flag.name.lower()}", message, **extra)
+        if not (self._latched & flag):
+            self._latched |= int(flag)
+            self.log_event(f"safety.{flag.name.lower() if flag.name else flag}", message, **extra)
 
     # -------------------------------------------------------------- the tick
     def apply(self, t: float, s: Sensors, u: Vec) -> Command:
-        """Check the sensors and the controller's u; return the command to send."""
+        """Check the sensors and the controller's u; return the command to send.
+
+        Written for the 1 kHz path: flags are plain ints, and each check is one or two numpy
+        calls on 5-vectors; the detailed message is built only when a check fires.
+        """
         lim = self.lim
         cmd = self.cmd
-        flags = Flag(0)
-        if self.state == State.ESTOPPED:
+        state = self.state
+        if state == State.ESTOPPED:
             cmd.u[:] = 0.0
             cmd.mode = DriveMode.OFF
-            self.flags = Flag.ESTOP
+            self._flags = int(Flag.ESTOP)
             return cmd
-        q, qd = s.q, s.qd
-        finite = bool(np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(s.tau_e).all()
-                      and np.isfinite(s.thetad).all() and np.isfinite(u).all())
+        flags = 0
+        q, qd, tau_e = s.q, s.qd, s.tau_e
+        # A NaN or inf anywhere makes the sum non-finite: one reduction per array.
+        finite = math.isfinite(
+            float(q.sum()) + float(qd.sum()) + float(tau_e.sum()) + float(s.thetad.sum()) + float(u.sum())
+        )
         if not finite:
-            flags |= Flag.NONFINITE
+            flags |= F_NONFINITE
             self.request_stop("non-finite sensor value or command", Flag.NONFINITE)
         stale = max(float(s.age_q_s.max()), float(s.age_theta_s.max()), float(s.age_tau_e_s.max()))
         if stale > lim.stale_s:
-            flags |= Flag.STALE
-            self.request_stop(f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)",
-                              Flag.STALE)
+            flags |= F_STALE
+            self.request_stop(
+                f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)", Flag.STALE
+            )
         if s.faults:
-            flags |= Flag.BACKEND_FAULT
+            flags |= F_BACKEND
             self.request_stop("backend fault: " + "; ".join(s.faults), Flag.BACKEND_FAULT)
+        wall = self._wall
         if finite:
-            over = np.abs(qd) > lim.qd_max
-            if over.any():
-                j = int(np.argmax(over))
-                flags |= Flag.VELOCITY
-                self.request_stop(f"joint {j + 1} velocity {qd[j]:.2f} rad/s beyond "
-                                  f"{lim.qd_max[j]:.2f}", Flag.VELOCITY)
-            big = np.abs(s.tau_e) > lim.tau_e_max
-            if big.any():
-                j = int(np.argmax(big))
-                flags |= Flag.TAU_E
-                self.request_stop(f"interaction torque {s.tau_e[j]:.1f} N·m on joint {j + 1} beyond "
-                                  f"{lim.tau_e_max[j]:.1f}", Flag.TAU_E)
-            below = lim.q_min - q
-            above = q - lim.q_max
-            if (below > lim.rom_tolerance).any() or (above > lim.rom_tolerance).any():
-                j = int(np.argmax(np.maximum(below, above)))
-                flags |= Flag.ROM
-                self.request_stop(f"joint {j + 1} at {math.degrees(q[j]):.1f} deg, beyond its range "
-                                  f"[{math.degrees(lim.q_min[j]):.0f}, {math.degrees(lim.q_max[j]):.0f}]",
-                                  Flag.ROM)
-            # Virtual walls inside the soft margin.
-            pen_lo = np.maximum(lim.q_min + lim.soft_margin - q, 0.0)
-            pen_hi = np.maximum(q - (lim.q_max - lim.soft_margin), 0.0)
-            wall = self._wall
-            wall[:] = lim.wall_K * (pen_lo - pen_hi)
-            inside = (pen_lo > 0) | (pen_hi > 0)
-            wall -= np.where(inside & (np.sign(qd) == np.sign(pen_hi - pen_lo)), lim.wall_D * qd, 0.0)
-            if inside.any():
-                flags |= Flag.ROM_SOFT
+            if float((np.abs(qd) - lim.qd_max).max()) > 0.0:
+                j = int(np.argmax(np.abs(qd) - lim.qd_max))
+                flags |= F_VELOCITY
+                self.request_stop(
+                    f"joint {j + 1} velocity {qd[j]:.2f} rad/s beyond {lim.qd_max[j]:.2f}", Flag.VELOCITY
+                )
+            if float((np.abs(tau_e) - lim.tau_e_max).max()) > 0.0:
+                j = int(np.argmax(np.abs(tau_e) - lim.tau_e_max))
+                flags |= F_TAU_E
+                self.request_stop(
+                    f"interaction torque {tau_e[j]:.1f} N·m on joint {j + 1} beyond {lim.tau_e_max[j]:.1f}",
+                    Flag.TAU_E,
+                )
+            # Distance inside the soft range; negative means inside the margin (or beyond).
+            np.minimum(q - self._soft_lo, self._soft_hi - q, out=self._dist)
+            dmin = float(self._dist.min())
+            if dmin < 0.0:
+                if dmin < -(lim.soft_margin + lim.rom_tolerance):
+                    j = int(np.argmin(self._dist))
+                    flags |= F_ROM
+                    self.request_stop(
+                        f"joint {j + 1} at {math.degrees(q[j]):.1f} deg, beyond its range "
+                        f"[{math.degrees(lim.q_min[j]):.0f}, {math.degrees(lim.q_max[j]):.0f}]",
+                        Flag.ROM,
+                    )
+                # Virtual walls: a spring pushing back, damped while moving further in.
+                pen_lo = np.maximum(self._soft_lo - q, 0.0)
+                pen_hi = np.maximum(q - self._soft_hi, 0.0)
+                wall[:] = lim.wall_K * (pen_lo - pen_hi)
+                wall -= np.where(((pen_lo > 0) & (qd < 0)) | ((pen_hi > 0) & (qd > 0)), lim.wall_D * qd, 0.0)
+                flags |= F_ROM_SOFT
+            elif self._wall_on:
+                wall[:] = 0.0
+            self._wall_on = dmin < 0.0
         else:
-            self._wall[:] = 0.0
-
-        # Compliant hold: gravity compensation plus damping (joints 1-2 directly, SEA motors via θ̇).
-        hold = self._hold
-        if finite:
-            hold[:] = self.dyn.gravity(q)
-            hold[:2] -= lim.hold_damping * qd[:2]
-            hold[2:] -= lim.hold_damping * qd[2:]
+            wall[:] = 0.0
+        state = self.state  # a check above may have started a stop
+        out = self._out
+        if state in (State.OK, State.CLAMPED):
+            np.add(u, wall, out=out)
         else:
-            hold[:] = 0.0
-
-        if self.state in (State.OK, State.CLAMPED):
-            out = u + self._wall
-        elif self.state == State.STOPPING:
-            self._alpha = max(0.0, self._alpha - self.dt / lim.ramp_s)
-            out = self._alpha * (u + self._wall) + (1.0 - self._alpha) * hold
-            if self._alpha <= 0.0:
-                self.state = State.STOPPED
-                self.log_event("safety.stopped", f"in compliant hold ({self.stop_reason})")
-        else:
-            if self._releasing:
-                self._release = max(0.0, self._release - self.dt / lim.release_s)
-            out = self._release * hold
-        if not np.isfinite(out).all():
-            out = np.zeros(5)
-        sat = np.abs(out) > lim.tau_max
-        if sat.any():
-            flags |= Flag.TORQUE_SAT
+            hold = self._hold  # compliant hold: gravity compensation plus damping
+            if finite:
+                hold[:] = self.dyn.gravity(q)
+                hold -= lim.hold_damping * qd
+            else:
+                hold[:] = 0.0
+            if state == State.STOPPING:
+                self._alpha = max(0.0, self._alpha - self.dt / lim.ramp_s)
+                if finite:
+                    np.add(u, wall, out=out)
+                    out *= self._alpha
+                    out += (1.0 - self._alpha) * hold
+                else:
+                    np.multiply(hold, 1.0 - self._alpha, out=out)
+                if self._alpha <= 0.0:
+                    self.state = State.STOPPED
+                    self.log_event("safety.stopped", f"in compliant hold ({self.stop_reason})")
+            else:
+                if self._releasing:
+                    self._release = max(0.0, self._release - self.dt / lim.release_s)
+                np.multiply(hold, self._release, out=out)
+        if not finite and not math.isfinite(float(out.sum())):
+            out[:] = 0.0
+        if float((np.abs(out) - lim.tau_max).max()) > 0.0:
+            flags |= F_TORQUE_SAT
             self._raise(Flag.TORQUE_SAT, "command saturated at the torque limit")
-        np.clip(out, -lim.tau_max, lim.tau_max, out=cmd.u)
-        if self.state == State.OK and flags & (Flag.TORQUE_SAT | Flag.ROM_SOFT):
-            self.state = State.CLAMPED
-        elif self.state == State.CLAMPED and not flags & (Flag.TORQUE_SAT | Flag.ROM_SOFT):
-            self.state = State.OK
-        if flags & Flag.ROM_SOFT:
+            np.clip(out, -lim.tau_max, lim.tau_max, out=cmd.u)
+        else:
+            cmd.u[:] = out
+        if flags & F_ROM_SOFT:
             self._raise(Flag.ROM_SOFT, "range-of-motion soft margin reached")
+        if self.state == State.OK and flags & (F_TORQUE_SAT | F_ROM_SOFT):
+            self.state = State.CLAMPED
+        elif self.state == State.CLAMPED and not flags & (F_TORQUE_SAT | F_ROM_SOFT):
+            self.state = State.OK
         cmd.mode = DriveMode.TORQUE
-        self.flags = flags | (self.flags & Flag.STOP_REQUEST)
+        self._flags = flags | self._stop_flags
         return cmd
+
+
+# Plain-int copies of the flags for the hot path (IntFlag arithmetic costs microseconds).
+F_ROM_SOFT = int(Flag.ROM_SOFT)
+F_ROM = int(Flag.ROM)
+F_VELOCITY = int(Flag.VELOCITY)
+F_TORQUE_SAT = int(Flag.TORQUE_SAT)
+F_TAU_E = int(Flag.TAU_E)
+F_STALE = int(Flag.STALE)
+F_NONFINITE = int(Flag.NONFINITE)
+F_BACKEND = int(Flag.BACKEND_FAULT)

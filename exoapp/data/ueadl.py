@@ -199,9 +199,7 @@ def list_trials(
     want_s = {s.upper() for s in sides} if sides is not None else None
     for name, want, known in (("task", want_t, TASKS), ("side", want_s, SIDES)):
         if want is not None and not want <= set(known):
-            raise DataError(
-                f"unknown {name} {sorted(want - set(known))}", hint=f"known: {', '.join(known)}"
-            )
+            raise DataError(f"unknown {name} {sorted(want - set(known))}", hint=f"known: {', '.join(known)}")
     out = []
     for path in root.glob("ADL*/*angles.csv"):
         try:
@@ -262,9 +260,7 @@ def read_columns(path: Path | str, columns: Sequence[str] = COLUMNS) -> dict[str
                     f"{path}: line {r + 2}, column {columns[k]!r}: not a number: {cell!r}"
                 ) from None
             if not math.isfinite(x):
-                raise DataError(
-                    f"{path}: line {r + 2}, column {columns[k]!r}: {cell!r} is not finite"
-                )
+                raise DataError(f"{path}: line {r + 2}, column {columns[k]!r}: {cell!r} is not finite")
             out[r, k] = x
     return {c: out[:, k].copy() for k, c in enumerate(columns)}
 

@@ -38,11 +38,13 @@ def load_mode(name: str) -> type[Mode]:
     try:
         cls = ep.load()
     except Exception as e:  # a plugin can fail in any way on import; report it, don't hide it
-        raise ModeError(f"mode {name!r} ({ep.value}) failed to load: {type(e).__name__}: {e}",
-                        hint="reinstall the plugin or run `exoapp modes` for details") from e
+        raise ModeError(
+            f"mode {name!r} ({ep.value}) failed to load: {type(e).__name__}: {e}",
+            hint="reinstall the plugin or run `exoapp modes` for details",
+        ) from e
     if not (isinstance(cls, type) and issubclass(cls, Mode)):
         raise ModeError(f"mode {name!r} ({ep.value}) is not an exoapp.modes.base.Mode subclass")
-    return cls  # type: ignore[no-any-return]
+    return cls
 
 
 def discover() -> list[ModeInfo]:

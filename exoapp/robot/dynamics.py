@@ -63,19 +63,19 @@ class Dynamics:
 
     def coriolis_matrix(self, q: Vec, qd: Vec) -> Vec:
         """C(q, q̇) with Ṁ − 2C skew-symmetric (pinocchio's Christoffel form)."""
-        return pin.computeCoriolisMatrix(self.model, self.data, q, qd)  # type: ignore[no-any-return]
+        return pin.computeCoriolisMatrix(self.model, self.data, q, qd)
 
     def gravity(self, q: Vec) -> Vec:
         """g(q)."""
-        return pin.computeGeneralizedGravity(self.model, self.data, q)  # type: ignore[no-any-return]
+        return pin.computeGeneralizedGravity(self.model, self.data, q)
 
     def rnea(self, q: Vec, qd: Vec, qdd: Vec) -> Vec:
         """Inverse dynamics M q̈ + C q̇ + g."""
-        return pin.rnea(self.model, self.data, q, qd, qdd)  # type: ignore[no-any-return]
+        return pin.rnea(self.model, self.data, q, qd, qdd)
 
     def nle(self, q: Vec, qd: Vec) -> Vec:
         """C(q, q̇) q̇ + g(q)."""
-        return pin.nonLinearEffects(self.model, self.data, q, qd)  # type: ignore[no-any-return]
+        return pin.nonLinearEffects(self.model, self.data, q, qd)
 
     def forward_kinematics(self, q: Vec) -> list[pin.SE3]:
         """World placement of each joint frame (for the viewer)."""

@@ -69,8 +69,13 @@ def _fmt(v: tuple[float, ...]) -> str:
     return " ".join(f"{x:.9g}" for x in v)
 
 
-def generate_urdf(upper_arm_m: float, forearm_m: float, *, joint0_fixed_rad: float | None = None,
-                  links: list[Body] | None = None) -> str:
+def generate_urdf(
+    upper_arm_m: float,
+    forearm_m: float,
+    *,
+    joint0_fixed_rad: float | None = None,
+    links: list[Body] | None = None,
+) -> str:
     """The URDF text for the given segment lengths (metres).
 
     ``joint0_fixed_rad`` turns the passive joint 0 into a fixed joint at that angle (the simulator
@@ -78,8 +83,10 @@ def generate_urdf(upper_arm_m: float, forearm_m: float, *, joint0_fixed_rad: flo
     bodies (the simulated patient's arm uses the same chain with anthropometric masses).
     """
     if not (0.22 <= upper_arm_m <= 0.42 and 0.18 <= forearm_m <= 0.58):
-        raise RobotModelError(f"segment lengths {upper_arm_m} m / {forearm_m} m outside the robot's "
-                              "adjustment (upper arm 0.22-0.42 m, forearm 0.18-0.58 m)")
+        raise RobotModelError(
+            f"segment lengths {upper_arm_m} m / {forearm_m} m outside the robot's "
+            "adjustment (upper arm 0.22-0.42 m, forearm 0.18-0.58 m)"
+        )
     parts = []
     for b in links if links is not None else bodies(upper_arm_m, forearm_m):
         ixx, iyy, izz = b.inertia()
@@ -91,9 +98,10 @@ def generate_urdf(upper_arm_m: float, forearm_m: float, *, joint0_fixed_rad: flo
             f'  <link name="{b.name}">\n'
             f'    <inertial><origin xyz="{_fmt(b.com)}"/><mass value="{b.mass:.9g}"/>\n'
             f'      <inertia ixx="{ixx:.9g}" ixy="0" ixz="0" iyy="{iyy:.9g}" iyz="0" izz="{izz:.9g}"/>'
-            f'</inertial>\n'
+            f"</inertial>\n"
             f'    <visual><origin xyz="{_fmt(b.com)}"/><geometry>{geom}</geometry></visual>\n'
-            f'  </link>')
+            f"  </link>"
+        )
     lo = (-0.35, *(math.radians(x) for x in TABLE3_Q_MIN_DEG))
     hi = (0.35, *(math.radians(x) for x in TABLE3_Q_MAX_DEG))
     effort = (0.0, *TABLE2_TAU_MAX_NM)
@@ -103,7 +111,8 @@ def generate_urdf(upper_arm_m: float, forearm_m: float, *, joint0_fixed_rad: flo
                 f'  <joint name="{name}" type="fixed">\n'
                 f'    <parent link="{parent}"/><child link="{child}"/>\n'
                 f'    <origin xyz="{_fmt(origin)}" rpy="0 0 {joint0_fixed_rad:.12g}"/>\n'
-                f'  </joint>')
+                f"  </joint>"
+            )
             continue
         parts.append(
             f'  <joint name="{name}" type="revolute">\n'
@@ -111,7 +120,8 @@ def generate_urdf(upper_arm_m: float, forearm_m: float, *, joint0_fixed_rad: flo
             f'    <origin xyz="{_fmt(origin)}" rpy="0 0 0"/><axis xyz="{axis}"/>\n'
             f'    <limit lower="{lo[i]:.9g}" upper="{hi[i]:.9g}" effort="{effort[i]:.9g}" velocity="8"/>\n'
             f'    <dynamics damping="0" friction="0"/>\n'
-            f'  </joint>')
+            f"  </joint>"
+        )
     return TEMPLATE.read_text(encoding="utf-8").format(links="\n".join(parts))
 
 
@@ -127,11 +137,14 @@ def validate_urdf(text: str, source: str = "URDF", expected: tuple[str, ...] = J
     try:
         root = ET.fromstring(text)
     except ET.ParseError as e:
-        raise RobotModelError(f"{source}: malformed XML: {e}", hint="regenerate it with "
-                              "`exoapp robot urdf` or check the file") from None
+        raise RobotModelError(
+            f"{source}: malformed XML: {e}", hint="regenerate it with `exoapp robot urdf` or check the file"
+        ) from None
     joints = [j for j in root.iter("joint") if j.get("type") != "fixed"]
     names = tuple(j.get("name") for j in joints)
     if names != expected:
-        raise RobotModelError(f"{source}: expected the movable joints {', '.join(expected)}, found "
-                              f"{len(names)}: {', '.join(str(n) for n in names) or 'none'}",
-                              hint="this robot has passive joint 0 and active joints 1-5")
+        raise RobotModelError(
+            f"{source}: expected the movable joints {', '.join(expected)}, found "
+            f"{len(names)}: {', '.join(str(n) for n in names) or 'none'}",
+            hint="this robot has passive joint 0 and active joints 1-5",
+        )

@@ -54,8 +54,7 @@ class SimClock:
         return self.t
 
     def sleep_until(self, t: float) -> None:
-        if t > self.t:
-            self.t = t
+        self.t = max(self.t, t)
 
     def advance(self, dt: float) -> None:
         """Let time pass, as slow work inside a tick would."""

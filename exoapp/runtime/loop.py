@@ -24,14 +24,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from exoapp.backends.base import Backend, DriveMode
 from exoapp.control.impedance import ImpedanceController
 from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Mode, Reference, Worker
 from exoapp.runtime.clock import Clock
-from exoapp.runtime.ring import RingBuffer
+from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import TickRecord
 
 
@@ -63,9 +61,19 @@ class EventQueue:
 
 
 class ControlLoop:
-    def __init__(self, *, backend: Backend, mode: Mode, controller: ImpedanceController,
-                 safety: Safety, clock: Clock, dt_s: float, ring: RingBuffer,
-                 events: EventQueue, stop_time_s: float) -> None:
+    def __init__(
+        self,
+        *,
+        backend: Backend,
+        mode: Mode,
+        controller: ImpedanceController,
+        safety: Safety,
+        clock: Clock,
+        dt_s: float,
+        ring: Ring,
+        events: EventQueue,
+        stop_time_s: float,
+    ) -> None:
         self.backend = backend
         self.mode = mode
         self.ctrl = controller
@@ -91,8 +99,7 @@ class ControlLoop:
 
     def _start_worker_threads(self) -> None:
         for w in self.workers:
-            th = threading.Thread(target=self._worker_thread, args=(w,), name=f"exoapp-{w.name}",
-                                  daemon=True)
+            th = threading.Thread(target=self._worker_thread, args=(w,), name=f"exoapp-{w.name}", daemon=True)
             th.start()
             self._threads.append(th)
 
@@ -127,7 +134,9 @@ class ControlLoop:
         realtime = clock.realtime
         if realtime:
             self._start_worker_threads()
-        next_due = [0.0] * len(self.workers)
+        # Inline workers are scheduled in whole ticks, so float sums never drift a call.
+        every = [max(1, round(w.period_s / dt)) for w in self.workers]
+        next_due = [0] * len(self.workers)
         perf = time.perf_counter
         t0 = clock.now()
         k = 0
@@ -147,23 +156,23 @@ class ControlLoop:
                     self.safety.release()  # any stop ends the session: lower the arm, then finish
                 if not realtime:
                     for i, w in enumerate(self.workers):
-                        if t >= next_due[i]:
-                            next_due[i] = t + w.period_s
+                        if k >= next_due[i]:
+                            next_due[i] = k + every[i]
                             try:
                                 w.fn(t)
                             except Exception as e:
                                 self._worker_failed(w, e)
-                                next_due[i] = float("inf")
+                                next_due[i] = n_total + 1
                 s = self.backend.read()
                 try:
                     self.mode.step(t, s, ref)
                 except Exception as e:  # the mode is a plugin: its failure stops the robot safely
                     from exoapp.control.safety import Flag
 
-                    self.safety.request_stop(f"mode step failed: {type(e).__name__}: {e}",
-                                             Flag.MODE_FAULT)
-                u = self.ctrl.step(s.q, s.qd, s.thetad, s.tau_e, ref.q_d,
-                                   ref.qd_d, ref.qdd_d, ref.anomaly_score)
+                    self.safety.request_stop(f"mode step failed: {type(e).__name__}: {e}", Flag.MODE_FAULT)
+                u = self.ctrl.step(
+                    s.q, s.qd, s.thetad, s.tau_e, ref.q_d, ref.qd_d, ref.qdd_d, ref.anomaly_score
+                )
                 cmd = self.safety.apply(t, s, u)
                 self.backend.write(cmd)
                 # ---- record
@@ -188,7 +197,7 @@ class ControlLoop:
                 overrun = late > half
                 rec.set("overrun", 1.0 if overrun else 0.0)
                 rec.set("safety_state", int(self.safety.state))
-                rec.set("safety_flags", int(self.safety.flags))
+                rec.set("safety_flags", self.safety.flag_bits)
                 rec.set("label_anomaly", 1.0 if self._truth and self._truth["label_anomaly"] else 0.0)
                 if overrun:
                     self.stats.missed += 1

@@ -7,8 +7,20 @@ row, *then* advances ``head``; the consumer reads up to ``head``, *then* advance
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 from numpy.typing import NDArray
+
+
+class Ring(Protocol):
+    """What the control loop needs of a ring buffer (in-process or shared memory)."""
+
+    dropped: int
+
+    def free(self) -> int: ...
+    def push(self, row: NDArray[np.float64]) -> bool: ...
+    def drain(self, max_rows: int | None = None) -> NDArray[np.float64]: ...
 
 
 class RingBuffer:

@@ -10,6 +10,7 @@ handles Ctrl-C/SIGTERM. In ``--realtime`` each worker (planner, inference) is a 
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import signal
 import sys
@@ -34,9 +35,8 @@ from exoapp.robot.dynamics import Dynamics
 from exoapp.robot.urdf import generate_urdf
 from exoapp.runtime.clock import SimClock, WallClock
 from exoapp.runtime.loop import ControlLoop, EventQueue
-from exoapp.runtime.ring import RingBuffer
+from exoapp.runtime.recorder_proc import RecorderProcess
 from exoapp.runtime.signals import N_COLUMNS
-from exoapp.sessions.recorder import SessionWriter
 
 
 @dataclass
@@ -85,37 +85,52 @@ def _stop_on_signals(stop: Callable[[str], None], estop: Callable[[str], None]) 
 
 
 @contextlib.contextmanager
-def _switch_interval(seconds: float, enabled: bool) -> Iterator[None]:
-    """A shorter GIL switch interval bounds how long another thread can hold the control task."""
+def _realtime_interpreter(switch_interval_s: float, enabled: bool) -> Iterator[None]:
+    """While a realtime session runs: a shorter GIL switch interval bounds how long another thread
+    can hold the control task, and the cyclic garbage collector is off (a full collection pauses
+    every thread for milliseconds; the tick allocates no reference cycles, so memory stays flat,
+    which the bench's 10-minute memory check confirms)."""
     old = sys.getswitchinterval()
+    gc_was_enabled = gc.isenabled()
     if enabled:
-        sys.setswitchinterval(seconds)
+        sys.setswitchinterval(switch_interval_s)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
     try:
         yield
     finally:
         sys.setswitchinterval(old)
+        if enabled:
+            gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
 
 
-def open_backend(opts: RunOptions, cfg: AppConfig, scenario: Scenario, rng_seed: int,
-                 q0: np.ndarray) -> Backend:
+def open_backend(
+    opts: RunOptions, cfg: AppConfig, scenario: Scenario, rng_seed: int, q0: np.ndarray
+) -> Backend:
     if opts.backend == "sim":
         from exoapp.backends.sim.backend import SimBackend
+
         world = scenario.make_world(cfg, np.random.default_rng(rng_seed + 1))
         return SimBackend(cfg, world=world, q0=q0, seed=rng_seed)
-    raise ExoappError(f"backend {opts.backend!r} is not available",
-                      hint="use --backend sim (the CAN backend has its own issue)")
+    raise ExoappError(
+        f"backend {opts.backend!r} is not available",
+        hint="use --backend sim (the CAN backend has its own issue)",
+    )
 
 
 def build_controller(cfg: AppConfig, dyn: Dynamics) -> ImpedanceController:
-    friction = FrictionModel.load(Path(cfg.controller.friction_file)) if cfg.controller.friction_file \
-        else None
+    friction = (
+        FrictionModel.load(Path(cfg.controller.friction_file)) if cfg.controller.friction_file else None
+    )
     return ImpedanceController(cfg.controller, dyn, cfg.sea, friction)
 
 
 def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
     """Run a session and return its folder. Raises ExoappError for bad input, before writing."""
-    cfg = load_config(opts.config, {**opts.overrides,
-                                    **({"sim": {"gui": True}} if opts.gui else {})})
+    cfg = load_config(opts.config, {**opts.overrides, **({"sim": {"gui": True}} if opts.gui else {})})
     scenario = load_scenario(opts.scenario) if opts.scenario else default_scenario()
     cfg = scenario.apply_to(cfg)
     mode_cls = load_mode(opts.mode)
@@ -128,76 +143,120 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
     controller = build_controller(cfg, dyn)
     q0 = scenario.start_pose()
     limits = SafetyLimits.from_config(cfg)
-    meta = {"mode": opts.mode, "backend": opts.backend, "seed": opts.seed,
-            "clock": "realtime" if opts.realtime else "fast", "rate_hz": cfg.loop.rate_hz,
-            "planned_duration_s": duration_s, "scenario": scenario.name}
-    with open_backend(opts, cfg, scenario, opts.seed, q0) as backend, SessionWriter.create(
-            Path(opts.sessions_dir), opts.mode,
-            urdf_text=generate_urdf(cfg.robot.upper_arm_m, cfg.robot.forearm_m),
-            config=to_dict(cfg), scenario=scenario.to_dict(),
-            meta=meta, rerun=cfg.recorder.rerun,
-            q_limits_rad=(limits.q_min, limits.q_max)) as writer:
-        ring = RingBuffer(int(cfg.recorder.ring_s * cfg.loop.rate_hz), N_COLUMNS)
-        holder: dict[str, ControlLoop] = {}
-        events = EventQueue(lambda: holder["loop"].t if "loop" in holder else 0.0,
-                            lambda: holder["loop"].tick if "loop" in holder else 0)
-        safety = Safety(limits, dyn, dt, events)
-        loop = ControlLoop(backend=backend, mode=mode, controller=controller, safety=safety,
-                           clock=WallClock(cfg.loop.spin_s) if opts.realtime else SimClock(),
-                           dt_s=dt, ring=ring, events=events,
-                           stop_time_s=limits.ramp_s + limits.release_s + 0.05)
-        holder["loop"] = loop
-        backend.enable()
-        ctx = ModeContext(cfg=cfg, dynamics=dyn, dt_s=dt, sensors=backend.read(),
-                          scenario=scenario.to_dict(),
-                          options=opts.mode_options, rng=np.random.default_rng(opts.seed + 2),
-                          log_event=events, add_worker=loop.add_worker)
-        mode.enter(ctx)
-        mode_summary: dict[str, Any] = {}
+    meta = {
+        "mode": opts.mode,
+        "backend": opts.backend,
+        "seed": opts.seed,
+        "clock": "realtime" if opts.realtime else "fast",
+        "rate_hz": cfg.loop.rate_hz,
+        "planned_duration_s": duration_s,
+        "scenario": scenario.name,
+    }
+    create_kwargs = dict(
+        root=Path(opts.sessions_dir),
+        mode=opts.mode,
+        urdf_text=generate_urdf(
+            cfg.robot.upper_arm_m, cfg.robot.forearm_m, joint0_fixed_rad=cfg.robot.joint0_rad
+        ),
+        config=to_dict(cfg),
+        scenario=scenario.to_dict(),
+        meta=meta,
+        rerun=cfg.recorder.rerun,
+        rerun_signal_rate_hz=cfg.recorder.rerun_rate_hz,
+        q_limits_rad=(limits.q_min, limits.q_max),
+    )
+    with open_backend(opts, cfg, scenario, opts.seed, q0) as backend:
+        recorder = RecorderProcess(
+            capacity=int(cfg.recorder.ring_s * cfg.loop.rate_hz),
+            width=N_COLUMNS,
+            flush_s=cfg.recorder.flush_period_s,
+            create_kwargs=create_kwargs,
+        )
+        status = "aborted"
+        extra: dict[str, Any] = {}
         errors: list[BaseException] = []
+        try:
+            ring = recorder.ring
+            holder: dict[str, ControlLoop] = {}
+            events = EventQueue(
+                lambda: holder["loop"].t if "loop" in holder else 0.0,
+                lambda: holder["loop"].tick if "loop" in holder else 0,
+            )
+            safety = Safety(limits, dyn, dt, events)
+            loop = ControlLoop(
+                backend=backend,
+                mode=mode,
+                controller=controller,
+                safety=safety,
+                clock=WallClock(cfg.loop.spin_s) if opts.realtime else SimClock(),
+                dt_s=dt,
+                ring=ring,
+                events=events,
+                stop_time_s=limits.ramp_s + limits.release_s + 0.05,
+            )
+            holder["loop"] = loop
+            backend.enable()
+            ctx = ModeContext(
+                cfg=cfg,
+                dynamics=dyn,
+                dt_s=dt,
+                sensors=backend.read(),
+                scenario=scenario.to_dict(),
+                options=opts.mode_options,
+                rng=np.random.default_rng(opts.seed + 2),
+                log_event=events,
+                add_worker=loop.add_worker,
+            )
+            mode.enter(ctx)
 
-        def control() -> None:
-            try:
-                loop.run(duration_s, backpressure=not opts.realtime)
-            except BaseException as e:  # surfaced in the main thread after the files are complete
-                errors.append(e)
-                safety.estop(f"control task crashed: {type(e).__name__}: {e}")
+            def control() -> None:
+                try:
+                    loop.run(duration_s, backpressure=not opts.realtime)
+                except BaseException as e:  # surfaced in the main thread once the files are complete
+                    errors.append(e)
+                    safety.estop(f"control task crashed: {type(e).__name__}: {e}")
+                    loop.stop_event.set()
+
+            def operator_stop(why: str) -> None:
+                events("operator.stop", why)
                 loop.stop_event.set()
 
-        def flush() -> None:
-            for t, tick, kind, message, extra in events.drain():
-                writer.log_event(t, tick, kind, message, **extra)
-            rows = ring.drain()
-            if len(rows):
-                writer.write_batch(rows)
-
-        thread = threading.Thread(target=control, name="exoapp-control", daemon=True)
-        with _stop_on_signals(lambda why: (events("operator.stop", why), loop.stop_event.set()),
-                              lambda why: safety.estop(why)), \
-                _switch_interval(cfg.loop.switch_interval_s, opts.realtime):
-            wall0 = time.perf_counter()
-            thread.start()
-            period = cfg.recorder.flush_period_s
-            while thread.is_alive():
-                thread.join(timeout=period if opts.realtime else 0.05)
-                flush()
-                if progress is not None:
-                    progress(loop.t, duration_s)
-            flush()
-            wall_s = time.perf_counter() - wall0
-        try:
-            mode_summary = mode.exit()
-        except Exception as e:
-            writer.log_event(loop.t, loop.tick, "mode.exit_failed", f"{type(e).__name__}: {e}")
-        stats = loop.stats
-        writer.close({
-            "stopped_by": stats.stopped_by,
-            "dropped_rows": ring.dropped,
-            "worker_errors": stats.worker_errors,
-            "mode_summary": mode_summary,
-            "wall_s": wall_s,
-            "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
-        })
+            thread = threading.Thread(target=control, name="exoapp-control", daemon=True)
+            with (
+                _stop_on_signals(operator_stop, safety.estop),
+                _realtime_interpreter(cfg.loop.switch_interval_s, opts.realtime),
+            ):
+                wall0 = time.perf_counter()
+                thread.start()
+                while thread.is_alive():
+                    thread.join(timeout=0.1)
+                    recorder.send_events(events.drain())
+                    if progress is not None:
+                        progress(loop.t, duration_s)
+                recorder.send_events(events.drain())
+                wall_s = time.perf_counter() - wall0
+            mode_summary: dict[str, Any] = {}
+            try:
+                mode_summary = mode.exit()
+            except Exception as e:
+                recorder.send_events(
+                    [(loop.t, loop.tick, "mode.exit_failed", f"{type(e).__name__}: {e}", {})]
+                )
+            stats = loop.stats
+            extra = {
+                "stopped_by": stats.stopped_by,
+                "dropped_rows": ring.dropped,
+                "worker_errors": stats.worker_errors,
+                "mode_summary": mode_summary,
+                "wall_s": wall_s,
+                "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
+            }
+            status = "complete" if not errors else "aborted"
+        except BaseException as e:
+            extra = {"error": f"{type(e).__name__}: {e}"}
+            raise
+        finally:
+            recorder.close(extra, status=status)
         if errors:
             raise errors[0]
-    return writer.path
+    return recorder.path

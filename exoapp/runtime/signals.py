@@ -58,12 +58,12 @@ N_COLUMNS = len(COLUMNS)
 class TickRecord:
     """Named views into one preallocated row; ``rec.q[:] = ...`` writes column q_1..q_5."""
 
-    __slots__ = ("row", *(g for g, _, _ in GROUPS))
-
     def __init__(self) -> None:
         self.row: NDArray[np.float64] = np.zeros(N_COLUMNS)
-        for g, _, _ in GROUPS:
-            object.__setattr__(self, g, self.row[SLICES[g]])
+        v = {g: self.row[SLICES[g]] for g, _, _ in GROUPS}
+        self.q, self.qd, self.theta, self.thetad = v["q"], v["qd"], v["theta"], v["thetad"]
+        self.tau_s, self.tau_j, self.tau_e, self.q_h = v["tau_s"], v["tau_j"], v["tau_e"], v["q_h"]
+        self.q_r, self.q_d, self.qd_d, self.z, self.u = v["q_r"], v["q_d"], v["qd_d"], v["z"], v["u"]
         self.q_h[:] = np.nan
 
     def set(self, group: str, value: float) -> None:

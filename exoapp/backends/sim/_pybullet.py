@@ -7,7 +7,7 @@ import os
 import sys
 
 
-def _quiet_import():  # type: ignore[no-untyped-def]
+def _quiet_import():
     sys.stdout.flush()
     sys.stderr.flush()
     saved = (os.dup(1), os.dup(2))

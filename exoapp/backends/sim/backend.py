@@ -16,6 +16,7 @@ What is simulated, and how (details in docs/simulation.md):
 
 from __future__ import annotations
 
+import contextlib
 import math
 import tempfile
 from pathlib import Path
@@ -23,10 +24,10 @@ from types import TracebackType
 from typing import Any, Protocol
 
 import numpy as np
-from exoapp.backends.sim._pybullet import p
 from numpy.typing import NDArray
 
 from exoapp.backends.base import Command, DriveMode, Sensors
+from exoapp.backends.sim._pybullet import p
 from exoapp.backends.sim.sea import SeaBank, friction_magnitude
 from exoapp.config import AppConfig
 from exoapp.errors import BackendError
@@ -67,8 +68,15 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, cfg: AppConfig, *, world: World | None = None, q0: Vec | None = None,
-                 seed: int = 0, dt_s: float | None = None) -> None:
+    def __init__(
+        self,
+        cfg: AppConfig,
+        *,
+        world: World | None = None,
+        q0: Vec | None = None,
+        seed: int = 0,
+        dt_s: float | None = None,
+    ) -> None:
         self.cfg = cfg
         self.dt_s = dt_s if dt_s is not None else 1.0 / cfg.loop.rate_hz
         self.world: World = world if world is not None else NoWorld()
@@ -83,13 +91,28 @@ class SimBackend:
         r = cfg.robot
         self.tau_max = np.asarray(r.tau_max_Nm)
         s = cfg.sea
-        self.sea = SeaBank(np.asarray(s.stiffness_Nm_rad), np.asarray(s.rotor_inertia_kgm2),
-                           np.minimum(s.motor_tau_max_Nm, self.tau_max[2:]),
-                           np.asarray(s.motor_speed_max_rad_s), h)
+        self.sea = SeaBank(
+            np.asarray(s.stiffness_Nm_rad),
+            np.asarray(s.rotor_inertia_kgm2),
+            np.minimum(s.motor_tau_max_Nm, self.tau_max[2:]),
+            np.asarray(s.motor_speed_max_rad_s),
+            h,
+        )
         f = sc.friction
         self._fa, self._fb = np.asarray(f.a_Nm), np.asarray(f.b_Nm)
         self._fc, self._fd = np.asarray(f.c_s_rad), np.asarray(f.d_Nms_rad)
-        self._sn = sc.sensors
+        sn = sc.sensors
+        self._sigma = np.r_[
+            [sn.q_noise_rad] * 5,
+            [sn.qd_noise_rad_s] * 5,
+            [sn.theta_noise_rad] * 3,
+            [sn.thetad_noise_rad_s] * 3,
+            [sn.spring_noise_Nm] * 3,
+            [sn.tau_j_noise_Nm] * 3,
+            [sn.tau_e_noise_Nm] * 5,
+        ]
+        self._quant = sn.q_quant_rad
+        self._tau_e_bias = np.asarray(sn.tau_e_bias_Nm, dtype=float)
 
         self.client = p.connect(p.GUI if sc.gui else p.DIRECT)
         if self.client < 0:
@@ -107,8 +130,13 @@ class SimBackend:
         self._tau = np.zeros(5)
         self._fric = np.zeros(3)
         self._zero3 = [0.0, 0.0, 0.0]
-        self._truth: dict[str, Any] = {"label_anomaly": False, "tau_e": self.tau_e_true,
-                                       "tau_f": self.tau_f_true, "q": self.q, "qd": self.qd}
+        self._truth: dict[str, Any] = {
+            "label_anomaly": False,
+            "tau_e": self.tau_e_true,
+            "tau_f": self.tau_f_true,
+            "q": self.q,
+            "qd": self.qd,
+        }
         self.reset(np.zeros(5) if q0 is None else np.asarray(q0, dtype=float))
 
     # ----------------------------------------------------------------- setup
@@ -119,20 +147,25 @@ class SimBackend:
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "exo.urdf"
             path.write_text(text, encoding="utf-8")
-            self.body = p.loadURDF(str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
-                                   physicsClientId=c)
+            self.body = p.loadURDF(
+                str(path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c
+            )
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(h, physicsClientId=c)
-        names = [p.getJointInfo(self.body, j, physicsClientId=c)[1].decode()
-                 for j in range(p.getNumJoints(self.body, physicsClientId=c))]
+        names = [
+            p.getJointInfo(self.body, j, physicsClientId=c)[1].decode()
+            for j in range(p.getNumJoints(self.body, physicsClientId=c))
+        ]
         self.jidx = [names.index(n) for n in ACTIVE_JOINTS]
         self.sea_idx = self.jidx[2:]
         for j in range(-1, p.getNumJoints(self.body, physicsClientId=c)):
-            p.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
-                             physicsClientId=c)
+            p.changeDynamics(
+                self.body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0, physicsClientId=c
+            )
         # Free the default velocity motors; friction motors are set every step.
-        p.setJointMotorControlArray(self.body, self.jidx, p.VELOCITY_CONTROL, forces=[0.0] * 5,
-                                    physicsClientId=c)
+        p.setJointMotorControlArray(
+            self.body, self.jidx, p.VELOCITY_CONTROL, forces=[0.0] * 5, physicsClientId=c
+        )
 
     def reset(self, q0: Vec) -> None:
         """Put the robot at rest at q0 (rad) with relaxed springs."""
@@ -174,17 +207,16 @@ class SimBackend:
     def close(self) -> None:
         self.enabled = False
         if self.client is not None and self.client >= 0:
-            try:
+            with contextlib.suppress(p.error):
                 p.disconnect(self.client)
-            except p.error:
-                pass
             self.client = -1
 
     def __enter__(self) -> SimBackend:
         return self
 
-    def __exit__(self, et: type[BaseException] | None, e: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
     # ----------------------------------------------------------------- physics
@@ -198,15 +230,23 @@ class SimBackend:
                 u5[2:] = -2.0 * self.sea.thetad
         else:
             u5 = u
-        np.clip(u5[:2], -self.tau_max[:2], self.tau_max[:2], out=tau[:2])
+        np.minimum(u5[:2], self.tau_max[:2], out=tau[:2])
+        np.maximum(tau[:2], -self.tau_max[:2], out=tau[:2])
         tau[2:] = self.sea.step(u5[2:], q[2:])
         self.world.interaction_torque(self.t, q, qd, self.tau_e_true)
         tau += self.tau_e_true
         fr = friction_magnitude(qd[2:], self._fa, self._fb, self._fc, self._fd)
-        p.setJointMotorControlArray(self.body, self.sea_idx, p.VELOCITY_CONTROL,
-                                    targetVelocities=self._zero3, forces=fr.tolist(), physicsClientId=c)
-        p.setJointMotorControlArray(self.body, self.jidx, p.TORQUE_CONTROL, forces=tau.tolist(),
-                                    physicsClientId=c)
+        p.setJointMotorControlArray(
+            self.body,
+            self.sea_idx,
+            p.VELOCITY_CONTROL,
+            targetVelocities=self._zero3,
+            forces=fr.tolist(),
+            physicsClientId=c,
+        )
+        p.setJointMotorControlArray(
+            self.body, self.jidx, p.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=c
+        )
         p.stepSimulation(physicsClientId=c)
         self.t += self.dt_s / self.substeps
         states = p.getJointStates(self.body, self.jidx, physicsClientId=c)
@@ -218,19 +258,28 @@ class SimBackend:
             self.tau_f_true[k] = states[2 + k][3]  # the friction motor's applied torque
 
     def _measure(self) -> None:
-        """Fill the sensor snapshot from the true state: noise, bias, quantization."""
-        s, sn, rng = self.sensors, self._sn, self.rng
+        """Fill the sensor snapshot from the true state: noise, bias, quantization.
+
+        One normal draw of all 27 noise values per tick, scaled by a preallocated sigma vector.
+        """
+        s = self.sensors
+        noise = self.rng.standard_normal(27)
+        noise *= self._sigma
         s.t_s = self.t
-        qn = self.q + rng.normal(0.0, sn.q_noise_rad, 5) if sn.q_noise_rad > 0 else self.q.copy()
-        if sn.q_quant_rad > 0:
-            qn = np.round(qn / sn.q_quant_rad) * sn.q_quant_rad
-        s.q[:] = qn
-        s.qd[:] = self.qd + rng.normal(0.0, sn.qd_noise_rad_s, 5)
-        s.theta[:] = self.sea.theta + rng.normal(0.0, sn.theta_noise_rad, 3)
-        s.thetad[:] = self.sea.thetad + rng.normal(0.0, sn.thetad_noise_rad_s, 3)
+        q = s.q
+        np.add(self.q, noise[0:5], out=q)
+        if self._quant > 0:
+            q /= self._quant
+            np.round(q, out=q)
+            q *= self._quant
+        np.add(self.qd, noise[5:10], out=s.qd)
+        np.add(self.sea.theta, noise[10:13], out=s.theta)
+        np.add(self.sea.thetad, noise[13:16], out=s.thetad)
         spring = self.sea.spring_torque(self.q[2:])
-        s.tau_s[:] = spring + rng.normal(0.0, sn.spring_noise_Nm, 3)
-        s.tau_j[:] = spring + self.tau_f_true + rng.normal(0.0, sn.tau_j_noise_Nm, 3)
-        s.tau_e[:] = self.tau_e_true + np.asarray(sn.tau_e_bias_Nm) + rng.normal(0.0, sn.tau_e_noise_Nm, 5)
+        np.add(spring, noise[16:19], out=s.tau_s)
+        np.add(spring, self.tau_f_true, out=s.tau_j)
+        s.tau_j += noise[19:22]
+        np.add(self.tau_e_true, self._tau_e_bias, out=s.tau_e)
+        s.tau_e += noise[22:27]
         s.age_q_h_s = self.world.healthy_side(self.t, s.q_h)
         self._truth["label_anomaly"] = self.world.label(self.t)

@@ -205,12 +205,7 @@ class TableMotion(Motion):
     ) -> None:
         q_nodes = np.asarray(q_nodes, dtype=np.float64)
         qd_nodes = np.asarray(qd_nodes, dtype=np.float64)
-        if (
-            q_nodes.shape != qd_nodes.shape
-            or q_nodes.ndim != 2
-            or q_nodes.shape[1] != N
-            or len(q_nodes) < 2
-        ):
+        if q_nodes.shape != qd_nodes.shape or q_nodes.ndim != 2 or q_nodes.shape[1] != N or len(q_nodes) < 2:
             raise ValueError(f"nodes must be (n >= 2, 5), got {q_nodes.shape}, {qd_nodes.shape}")
         super().__init__(q_nodes[0])
         self.kind = kind  # type: ignore[misc]
@@ -290,9 +285,7 @@ def _periodic_table(
     return TableMotion(dt, q, qd, loop_from_s=n_ramp * dt, kind=kind)
 
 
-def _hermite_segment(
-    q0: Vec, v0: Vec, q1: Vec, v1: Vec, *, duration: float, dt: float
-) -> tuple[Vec, Vec]:
+def _hermite_segment(q0: Vec, v0: Vec, q1: Vec, v1: Vec, *, duration: float, dt: float) -> tuple[Vec, Vec]:
     """Nodes (excluding the first, including the last) of the cubic from (q0, v0) to (q1, v1)."""
     n = max(1, round(duration / dt))
     T = n * dt
@@ -346,9 +339,7 @@ def recorded_motion(
     parts_q: list[Vec] = []
     parts_v: list[Vec] = []
     if ramp_s > 0 or start is not None:
-        rq, rv = _hermite_segment(
-            q_start, np.zeros(N), q_first, v_first, duration=max(ramp_s, dt), dt=dt
-        )
+        rq, rv = _hermite_segment(q_start, np.zeros(N), q_first, v_first, duration=max(ramp_s, dt), dt=dt)
         parts_q += [q_start[None, :], rq[:-1]]
         parts_v += [np.zeros((1, N)), rv[:-1]]
     i_first = sum(len(p) for p in parts_q)
@@ -391,9 +382,7 @@ def _check_len(key: str, value: tuple[float, ...], allowed: tuple[int, ...], sou
 
 
 def _check_pose(key: str, value_deg: tuple[float, ...], source: str) -> None:
-    for i, (x, lo, hi) in enumerate(
-        zip(value_deg, TABLE3_Q_MIN_DEG, TABLE3_Q_MAX_DEG, strict=False)
-    ):
+    for i, (x, lo, hi) in enumerate(zip(value_deg, TABLE3_Q_MIN_DEG, TABLE3_Q_MAX_DEG, strict=False)):
         if not lo <= x <= hi:
             raise ConfigError(
                 key, f"joint {i + 1}: {x} deg outside Table 3's [{lo}, {hi}] deg", source=source
@@ -425,9 +414,7 @@ class SinusoidMotionConfig:
     amplitude_deg: tuple[float, ...] = param(
         (0.0, 20.0, 0.0, 20.0, 0.0), "deg", "swing amplitude per joint (0: still)", lo=0, hi=90
     )
-    period_s: tuple[float, ...] = param(
-        (8.0,) * 5, "s", "period per joint", lo=0.2, lo_open=False, hi=600
-    )
+    period_s: tuple[float, ...] = param((8.0,) * 5, "s", "period per joint", lo=0.2, lo_open=False, hi=600)
     phase_deg: tuple[float, ...] = param((0.0,) * 5, "deg", "phase per joint", lo=-360, hi=360)
     ramp_s: float = param(2.0, "s", "blend-in from the start pose (quintic)", lo=0, hi=60)
 
@@ -504,9 +491,7 @@ class CircleMotionConfig:
     def build(self) -> Motion:
         start = np.radians(self.start_deg or self.centre_deg)
         curve = self._curve(self.KIND == "lemniscate")
-        return _periodic_table(
-            self.KIND, curve, start=start, period_s=self.period_s, ramp_s=self.ramp_s
-        )
+        return _periodic_table(self.KIND, curve, start=start, period_s=self.period_s, ramp_s=self.ramp_s)
 
 
 @dataclass(frozen=True)
@@ -546,9 +531,7 @@ class FreeMotionConfig:
         _check_pose(prefix + "start_deg", self.start_deg, source)
         for i, (lo, hi) in enumerate(zip(self.range_min_deg, self.range_max_deg, strict=True)):
             if lo > hi:
-                raise ConfigError(
-                    prefix + "range_min_deg", f"joint {i + 1}: {lo} > max {hi}", source=source
-                )
+                raise ConfigError(prefix + "range_min_deg", f"joint {i + 1}: {lo} > max {hi}", source=source)
         if int(self.bandwidth_hz * self.loop_s) < self.n_components:
             raise ConfigError(
                 prefix + "n_components",
@@ -564,9 +547,7 @@ class FreeMotionConfig:
         c, hw = (lo + hi) / 2, (hi - lo) / 2
         k_max = int(self.bandwidth_hz * self.loop_s)
         K = self.n_components
-        harm = np.stack(
-            [rng.choice(np.arange(1, k_max + 1), K, replace=False) for _ in range(N)], 1
-        )
+        harm = np.stack([rng.choice(np.arange(1, k_max + 1), K, replace=False) for _ in range(N)], 1)
         amp = rng.uniform(0.5, 1.0, (K, N)) / np.sqrt(harm)
         amp *= hw / amp.sum(axis=0)
         phase = rng.uniform(0, 2 * math.pi, (K, N))
@@ -593,12 +574,8 @@ class UeadlMotionConfig:
         "trial file: a path relative to the scenario's folder, or "
         "'ueadl:ADL001/ADL001FR1angles.csv' in the UE-ADL dataset",
     )
-    start_deg: tuple[float, ...] = param(
-        (), "deg", "pose at t = 0 (empty: the trial's first sample)"
-    )
-    ramp_s: float = param(
-        2.0, "s", "cubic from the start pose to the trial's first sample", lo=0, hi=60
-    )
+    start_deg: tuple[float, ...] = param((), "deg", "pose at t = 0 (empty: the trial's first sample)")
+    ramp_s: float = param(2.0, "s", "cubic from the start pose to the trial's first sample", lo=0, hi=60)
     end: str = param("loop", "-", "after the trial: 'loop' (return and repeat) or 'hold'")
     return_s: float = param(
         1.5, "s", "duration of the return to the first sample when looping", lo=0.1, hi=60
@@ -609,9 +586,7 @@ class UeadlMotionConfig:
         if not self.file:
             raise ConfigError(prefix + "file", "required for kind = 'ueadl'", source=source)
         if self.end not in ("loop", "hold"):
-            raise ConfigError(
-                prefix + "end", f"{self.end!r}: expected 'loop' or 'hold'", source=source
-            )
+            raise ConfigError(prefix + "end", f"{self.end!r}: expected 'loop' or 'hold'", source=source)
         _check_len(prefix + "start_deg", self.start_deg, (0, 5), source)
         _check_pose(prefix + "start_deg", self.start_deg, source)
 

@@ -35,7 +35,6 @@ w(t) is the quintic ramp (``smoothstep5``) in over ramp_s after start, out over 
 """
 
 # Unit suffixes (gain_Nm_rad, torque_Nm) follow STYLE.md, not PEP 8 case.
-# ruff: noqa: N815
 
 from __future__ import annotations
 
@@ -112,9 +111,7 @@ class PatientConfig:
     """The simulated patient; ``kind`` picks the defaults (KIND_DEFAULTS), a field overrides."""
 
     kind: str = param("healthy", "-", "healthy | mild | severe | none")
-    body_mass_kg: float = param(
-        70.0, "kg", "body mass (sets the arm's segment masses)", lo=30.0, hi=200.0
-    )
+    body_mass_kg: float = param(70.0, "kg", "body mass (sets the arm's segment masses)", lo=30.0, hi=200.0)
     upper_arm_m: float = param(
         0.0,
         "m",
@@ -136,18 +133,14 @@ class PatientConfig:
         "drive damping, joints 1-5 (<= D_CAP_NMS_RAD)",
         lo=0.0,
     )
-    alpha: float = param(
-        1.0, "-", "fraction of their own arm's weight the person carries", lo=0.0, hi=1.0
-    )
+    alpha: float = param(1.0, "-", "fraction of their own arm's weight the person carries", lo=0.0, hi=1.0)
     spastic_k_Nms_rad: tuple[float, ...] = param(
         (0.0,) * 5, "N·m·s/rad", "spastic resistance slope above v_th, joints 1-5", lo=0.0
     )
     spastic_v_th_rad_s: float = param(
         0.35, "rad/s", "velocity threshold of the spastic resistance", lo=0.0, hi=5.0
     )
-    tone: float = param(
-        0.0, "-", "muscle tone: scales the spastic resistance (1: nominal)", lo=0.0, hi=2.0
-    )
+    tone: float = param(0.0, "-", "muscle tone: scales the spastic resistance (1: nominal)", lo=0.0, hi=2.0)
 
     def validate(self, prefix: str = "", source: str = "") -> None:
         if self.kind not in PATIENT_KINDS:
@@ -176,16 +169,13 @@ class PatientConfig:
                 key = "D_h_Nms_rad" if self.spastic_k_Nms_rad[i] == 0 else "spastic_k_Nms_rad"
                 raise ConfigError(
                     prefix + key,
-                    f"joint {i + 1}: damping {d:g} N·m·s/rad (D_h + "
-                    f"tone·k_s) exceeds {D_CAP_NMS_RAD[i]}",
+                    f"joint {i + 1}: damping {d:g} N·m·s/rad (D_h + tone·k_s) exceeds {D_CAP_NMS_RAD[i]}",
                     source=source,
                     hint="explicit integration at 1 kHz on the small link inertias needs it lower",
                 )
 
 
-def patient_config_from(
-    data: dict[str, Any], *, prefix: str = "patient.", source: str = ""
-) -> PatientConfig:
+def patient_config_from(data: dict[str, Any], *, prefix: str = "patient.", source: str = "") -> PatientConfig:
     """A PatientConfig from a scenario's [patient] table: the kind's defaults, then its keys."""
     from exoapp.config import from_dict
 
@@ -231,9 +221,7 @@ class EventConfig:
             if isinstance(j, bool) or not isinstance(j, int) or not 1 <= j <= N:
                 raise ConfigError(prefix + "joints", f"{j!r} is not a joint 1-5", source=source)
         if len(set(self.joints)) != len(self.joints):
-            raise ConfigError(
-                prefix + "joints", f"repeated joint in {list(self.joints)}", source=source
-            )
+            raise ConfigError(prefix + "joints", f"repeated joint in {list(self.joints)}", source=source)
 
     def to_dict(self) -> dict[str, Any]:
         d = _cfg_to_dict(self)
@@ -282,9 +270,7 @@ class DeviationEvent(EventConfig):
     offset_deg: tuple[float, ...] = param(
         (10.0,), "deg", "signed offset per listed joint (one value applies to all)", lo=-60, hi=60
     )
-    gain_Nm_rad: float = param(
-        10.0, "N·m/rad", "least drive gain of the deviation", lo=0.0, hi=K_CAP_NM_RAD
-    )
+    gain_Nm_rad: float = param(10.0, "N·m/rad", "least drive gain of the deviation", lo=0.0, hi=K_CAP_NM_RAD)
     ramp_s: float = param(0.3, "s", "smooth onset and release", lo=0.0, hi=30.0)
 
     def validate(self, prefix: str = "", source: str = "") -> None:
@@ -355,9 +341,7 @@ def any_active(events: Sequence[EventConfig], t: float) -> bool:
     return any(e.start_s <= t < e.end_s for e in events)
 
 
-def envelope(
-    t: float, start: float, end: float, ramp_in: float, ramp_out: float
-) -> tuple[float, float]:
+def envelope(t: float, start: float, end: float, ramp_in: float, ramp_out: float) -> tuple[float, float]:
     """w(t), ẇ(t): 0 outside [start, end), quintic ramps inside the window (clamped to its half)."""
     if t < start or t >= end:
         return 0.0, 0.0
@@ -432,8 +416,7 @@ class _Ev:
             self.values = per_joint(cfg.torque_Nm)
         elif isinstance(cfg, SpasmEvent):
             self.values = [
-                SYNERGY_SIGN[j] * x
-                for j, x in zip(self.joints, per_joint(cfg.torque_Nm), strict=True)
+                SYNERGY_SIGN[j] * x for j, x in zip(self.joints, per_joint(cfg.torque_Nm), strict=True)
             ]
             self.r_in, self.r_out = cfg.onset_s, cfg.release_s
         else:  # pragma: no cover
@@ -470,9 +453,7 @@ class Patient:
         self._D = np.array(cfg.D_h_Nms_rad, dtype=np.float64)
         self._g_scale = 1.0 - cfg.alpha
         bodies = human_arm_bodies(cfg.body_mass_kg, self.upper_arm_m, self.forearm_m)
-        self.arm = Dynamics(
-            generate_urdf(self.upper_arm_m, self.forearm_m, links=bodies), joint0_rad
-        )
+        self.arm = Dynamics(generate_urdf(self.upper_arm_m, self.forearm_m, links=bodies), joint0_rad)
         ks = np.array(cfg.spastic_k_Nms_rad) * cfg.tone
         self._spastic = [(j, float(ks[j])) for j in range(N) if ks[j] > 0.0]
         self._v_th = cfg.spastic_v_th_rad_s

@@ -154,9 +154,7 @@ class Scenario:
     def make_world(self, cfg: AppConfig, rng: np.random.Generator) -> SimWorld:
         """The world for a sim session on ``cfg`` (after :meth:`apply_to`)."""
         r = cfg.robot
-        return self.build(
-            rng, upper_arm_m=r.upper_arm_m, forearm_m=r.forearm_m, joint0_rad=r.joint0_rad
-        )
+        return self.build(rng, upper_arm_m=r.upper_arm_m, forearm_m=r.forearm_m, joint0_rad=r.joint0_rad)
 
     def build(
         self,
@@ -246,8 +244,7 @@ def resolve_file(value: str, *, base_dir: Path | None, key: str, source: str) ->
             key,
             f"{value!r}: file not found ({p})",
             source=source,
-            hint="paths are relative to the scenario's folder; 'ueadl:ADL001/...' "
-            "reads the UE-ADL dataset",
+            hint="paths are relative to the scenario's folder; 'ueadl:ADL001/...' reads the UE-ADL dataset",
         )
     return str(p.resolve())
 
@@ -262,18 +259,14 @@ def scenario_from_dict(
     """Validate a scenario's data (as read from TOML) into a :class:`Scenario`."""
     for k in data:
         if k not in TOP_KEYS:
-            raise ConfigError(
-                k, "unknown key", source=source, hint=f"known keys: {', '.join(TOP_KEYS)}"
-            )
+            raise ConfigError(k, "unknown key", source=source, hint=f"known keys: {', '.join(TOP_KEYS)}")
     name = _get_str(data, "name", default_name, source)
     description = _get_str(data, "description", "", source)
     duration = data.get("duration_s", 30.0)
     if isinstance(duration, bool) or not isinstance(duration, (int, float)):
         raise ConfigError("duration_s", f"expected a number, got {duration!r}", source=source)
     if not 0.0 < float(duration) <= 86400.0:
-        raise ConfigError(
-            "duration_s", f"{duration} out of range: must be in (0, 86400] s", source=source
-        )
+        raise ConfigError("duration_s", f"{duration} out of range: must be in (0, 86400] s", source=source)
     patient = patient_config_from(_get_table(data, "patient", source), source=source)
     motion = _motion_from(_get_table(data, "motion", source), source, base_dir)
     stream = _stream_from(_get_table(data, "stream", source), source)
@@ -329,14 +322,10 @@ def _stream_from(d: dict[str, Any], source: str) -> StreamConfig:
             and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w)
         )
         if not ok:
-            raise ConfigError(
-                key, f"window {i}: expected [start, end] in s, got {w!r}", source=source
-            )
+            raise ConfigError(key, f"window {i}: expected [start, end] in s, got {w!r}", source=source)
         a, b = float(w[0]), float(w[1])
         if not 0.0 <= a < b:
-            raise ConfigError(
-                key, f"window {i}: [{a}, {b}] must have 0 <= start < end", source=source
-            )
+            raise ConfigError(key, f"window {i}: [{a}, {b}] must have 0 <= start < end", source=source)
         windows.append((a, b))
     cfg = from_dict(StreamConfig, d, prefix="stream.", source=source)
     return dataclasses.replace(cfg, dropout_windows_s=tuple(windows))
@@ -361,9 +350,7 @@ def _event_from(d: Any, prefix: str, source: str) -> Event:
     if isinstance(joints, int) and not isinstance(joints, bool):
         joints = [joints]
     if not isinstance(joints, list) or not joints:
-        raise ConfigError(
-            prefix + "joints", f"expected a list of joints 1-5, got {joints!r}", source=source
-        )
+        raise ConfigError(prefix + "joints", f"expected a list of joints 1-5, got {joints!r}", source=source)
     for j in joints:
         if isinstance(j, bool) or not isinstance(j, int) or not 1 <= j <= 5:
             raise ConfigError(prefix + "joints", f"{j!r} is not a joint 1-5", source=source)

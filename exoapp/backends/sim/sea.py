@@ -21,6 +21,8 @@ class SeaBank:
         self.B = np.asarray(inertia, dtype=float)
         self.tau_max = np.asarray(tau_max, dtype=float)
         self.speed_max = np.asarray(speed_max, dtype=float)
+        self._neg_tau_max = -self.tau_max
+        self._neg_speed_max = -self.speed_max
         self.theta = np.zeros(3)
         self.thetad = np.zeros(3)
         self.set_dt(dt_s)
@@ -43,7 +45,8 @@ class SeaBank:
 
     def step(self, u: Vec, q_sea: Vec) -> Vec:
         """Advance one step under motor torque u (saturated); returns the mean spring torque."""
-        np.clip(u, -self.tau_max, self.tau_max, out=self._u)
+        np.minimum(u, self.tau_max, out=self._u)  # np.clip costs 3x as much on 3-vectors
+        np.maximum(self._u, self._neg_tau_max, out=self._u)
         theta_eq = q_sea + self._u / self.K
         e0 = self.theta - theta_eq
         v0 = self.thetad
@@ -52,22 +55,23 @@ class SeaBank:
         e1 = e0 * self._c + v0 / w * self._s
         v1 = -e0 * w * self._s + v0 * self._c
         self.theta[:] = theta_eq + e1
-        np.clip(v1, -self.speed_max, self.speed_max, out=self.thetad)
+        np.minimum(v1, self.speed_max, out=self.thetad)
+        np.maximum(self.thetad, self._neg_speed_max, out=self.thetad)
         return self.tau_avg
 
     def spring_torque(self, q_sea: Vec) -> Vec:
         """τ_o = K(θ − q), what the potentiometers measure."""
-        return self.K * (self.theta - q_sea)  # type: ignore[no-any-return]
+        return self.K * (self.theta - q_sea)
 
 
 def friction_magnitude(v: Vec, a: Vec, b: Vec, c: Vec, d: Vec) -> Vec:
     """|τ_f| of eq. (38), first line: a + b·exp(−c|q̇|) + d|q̇| (Stribeck plus viscous)."""
     av = np.abs(v)
-    return a + b * np.exp(-c * av) + d * av  # type: ignore[no-any-return]
+    return a + b * np.exp(-c * av) + d * av
 
 
 def friction_polynomial(v: Vec, abar: Vec, bbar: Vec, cbar: Vec) -> Vec:
     """The low-speed model of eq. (38), second line, as a signed torque along q̇:
     (ā + b̄|q̇| + c̄ q̇²)·sgn(q̇) = Y(q̇) ζ."""
     av = np.abs(v)
-    return (abar + bbar * av + cbar * av * av) * np.sign(v)  # type: ignore[no-any-return]
+    return (abar + bbar * av + cbar * av * av) * np.sign(v)

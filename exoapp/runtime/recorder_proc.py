@@ -1,0 +1,229 @@
+"""The session writer in a child process, fed through a shared-memory ring buffer.
+
+Why a process: writing Parquet and Rerun from a thread of the control process held the GIL for
+milliseconds per flush; a 60 s realtime session measured lateness p99 of 1.1 ms and 916 missed
+deadlines that way, against 27 µs p99 without the Rerun writer (docs/runtime.md). In a child
+process the writer runs on the other core and never touches the control process's GIL.
+
+Protocol: the control thread pushes tick rows into :class:`SharedRing` (a numpy array on
+``multiprocessing.shared_memory``, head and tail counters beside it); the parent's main thread
+forwards events and the final ``close`` over a pipe. The child drains the ring every flush period.
+If the parent dies (SIGKILL), the child notices its parent is gone, writes what the ring still holds
+and leaves the session marked incomplete.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from multiprocessing.connection import Connection
+from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from exoapp.errors import SessionError
+
+_HEADER = 2  # int64 slots before the rows: head (rows pushed), tail (rows drained)
+
+
+class SharedRing:
+    """Single-producer single-consumer ring of float64 rows in shared memory.
+
+    Same contract as :class:`exoapp.runtime.ring.RingBuffer`: the producer writes the row, then
+    advances ``head``; the consumer copies rows up to ``head``, then advances ``tail``. Each counter
+    has one writer; x86 and ARM stores of aligned int64 are atomic and, with the row written first,
+    a consumer never sees a half-written row (x86 keeps store order; see docs/runtime.md for ARM).
+    """
+
+    def __init__(self, capacity: int, width: int, name: str | None = None) -> None:
+        self.capacity, self.width = int(capacity), int(width)
+        size = 8 * (_HEADER + self.capacity * self.width)
+        self.owner = name is None
+        self.shm = SharedMemory(name=name, create=self.owner, size=size)
+        if not self.owner:
+            # Python < 3.13 registers an attached block with this process's resource tracker,
+            # which would unlink it when the recorder exits; only the creator owns it.
+            from multiprocessing import resource_tracker
+
+            resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore[attr-defined]
+        buf = self.shm.buf
+        self.ctr: NDArray[np.int64] = np.ndarray((_HEADER,), dtype=np.int64, buffer=buf)
+        self.data: NDArray[np.float64] = np.ndarray(
+            (self.capacity, self.width), dtype=np.float64, buffer=buf, offset=8 * _HEADER
+        )
+        if self.owner:
+            self.ctr[:] = 0
+        self.dropped = 0
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def free(self) -> int:
+        return self.capacity - int(self.ctr[0] - self.ctr[1])
+
+    def push(self, row: NDArray[np.float64]) -> bool:
+        head = int(self.ctr[0])
+        if head - int(self.ctr[1]) >= self.capacity:
+            self.dropped += 1
+            return False
+        self.data[head % self.capacity] = row
+        self.ctr[0] = head + 1
+        return True
+
+    def drain(self, max_rows: int | None = None) -> NDArray[np.float64]:
+        head, tail = int(self.ctr[0]), int(self.ctr[1])
+        n = head - tail if max_rows is None else min(head - tail, max_rows)
+        if n <= 0:
+            return np.empty((0, self.width))
+        i0 = tail % self.capacity
+        i1 = i0 + n
+        if i1 <= self.capacity:
+            out = self.data[i0:i1].copy()
+        else:
+            out = np.concatenate((self.data[i0:], self.data[: i1 - self.capacity]))
+        self.ctr[1] = tail + n
+        return out
+
+    def close(self) -> None:
+        # Views must go before the buffer can be released.
+        del self.ctr, self.data
+        self.shm.close()
+        if self.owner:
+            self.shm.unlink()
+
+
+def _child(
+    ring_name: str,
+    capacity: int,
+    width: int,
+    conn: Connection,
+    parent_pid: int,
+    flush_s: float,
+    create_kwargs: dict[str, Any],
+) -> None:
+    from exoapp.sessions.recorder import SessionWriter
+
+    ring = SharedRing(capacity, width, name=ring_name)
+    try:
+        try:
+            writer = SessionWriter.create(**create_kwargs)
+        except Exception as e:  # reported to the parent, which raises it as a SessionError
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+            return
+        conn.send(("path", str(writer.path)))
+        summary: dict[str, Any] | None = None
+        while summary is None:
+            if conn.poll(flush_s):
+                msg = conn.recv()
+                kind = msg[0]
+                if kind == "events":
+                    for t, tick, ek, message, extra in msg[1]:
+                        writer.log_event(t, tick, ek, message, **extra)
+                elif kind == "close":
+                    rows = ring.drain()
+                    if len(rows):
+                        writer.write_batch(rows)
+                    summary = writer.close(msg[1], status=msg[2])
+                    conn.send(("summary", summary))
+                    break
+            rows = ring.drain()
+            if len(rows):
+                writer.write_batch(rows)
+            if os.getppid() != parent_pid:  # the parent was killed: keep what we have
+                rows = ring.drain()
+                if len(rows):
+                    writer.write_batch(rows)
+                writer.close({"stopped_by": "control process died"}, status="incomplete")
+                return
+    finally:
+        ring.close()
+
+
+class RecorderProcess:
+    """Start with the SessionWriter.create arguments; push rows into ``ring``; ``close`` at the end."""
+
+    def __init__(self, *, capacity: int, width: int, flush_s: float, create_kwargs: dict[str, Any]) -> None:
+        self.ring = SharedRing(capacity, width)
+        # A fresh interpreter started with `python -m`, not multiprocessing: spawn would re-import
+        # the caller's __main__ (a script without a main guard would run twice), fork would copy
+        # the simulator and any threads. The socket pair carries pickled messages both ways.
+        mine, theirs = socket.socketpair()
+        self._sock = mine
+        self._conn = Connection(os.dup(mine.fileno()))
+        args = (self.ring.name, capacity, width, os.getpid(), flush_s, create_kwargs)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "exoapp.runtime.recorder_proc", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),),
+            stdin=subprocess.DEVNULL,
+        )
+        theirs.close()
+        self._conn.send(("start", args))
+        self.path = Path(self._expect("path", timeout=60.0))
+        self._closed = False
+
+    def _expect(self, kind: str, timeout: float) -> Any:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if self._conn.poll(0.1):
+                try:
+                    got, value = self._conn.recv()
+                except EOFError:
+                    break
+                if got == "error":
+                    self._shutdown()
+                    raise SessionError(f"session could not start: {value}")
+                if got == kind:
+                    return value
+            elif self.proc.poll() is not None:
+                break
+        self._shutdown()
+        raise SessionError(
+            f"the recorder process did not answer ({kind})", hint="check disk space and the sessions folder"
+        )
+
+    def send_events(self, events: list[tuple[float, int, str, str, dict[str, Any]]]) -> None:
+        if events:
+            self._conn.send(("events", events))
+
+    def close(self, summary_extra: dict[str, Any], status: str = "complete") -> dict[str, Any]:
+        """Write the remaining rows and the summary; returns summary.json's content."""
+        if self._closed:
+            raise SessionError("session already closed")
+        self._closed = True
+        self._conn.send(("close", summary_extra, status))
+        try:
+            summary: dict[str, Any] = self._expect("summary", timeout=120.0)
+        finally:
+            self._shutdown()
+        return summary
+
+    def _shutdown(self) -> None:
+        try:
+            self.proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._conn.close()
+        self._sock.close()
+        self.ring.close()
+
+
+def main(fd: int) -> None:
+    """Entry point of the recorder process (``python -m exoapp.runtime.recorder_proc FD``)."""
+    conn = Connection(fd)
+    kind, args = conn.recv()
+    if kind != "start":  # pragma: no cover
+        raise SystemExit(f"recorder: unexpected first message {kind!r}")
+    ring_name, capacity, width, parent_pid, flush_s, create_kwargs = args
+    _child(ring_name, capacity, width, conn, parent_pid, flush_s, create_kwargs)
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]))

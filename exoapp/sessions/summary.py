@@ -1,0 +1,214 @@
+"""Session summary figures, computed incrementally from the recorder's batches.
+
+A session may last ten minutes or more (600 000 rows at 1 kHz), so ``summary.json`` is never
+computed by re-reading ``signals.parquet`` at close: :class:`SummaryAccumulator` folds every batch
+into running sums as it is written, and :meth:`SummaryAccumulator.figures` turns them into the
+summary at the end.
+
+What is kept, and why:
+
+* sums of squares per joint for the RMS figures (tracking error q - q_d, interaction torque τ_e);
+  non-finite samples (q_d is NaN before the first plan, for example) are left out and counted, so
+  one NaN does not turn the whole figure into NaN;
+* the running maximum of the range-of-motion excursion beyond ``[q_min, q_max]``;
+* the lateness ``late_s`` and tick duration ``tick_s`` of *every* tick, as growing float32 arrays
+  (4 bytes a tick: 2.4 MB per signal for ten minutes at 1 kHz). Percentiles are then exact, not
+  quantised by a histogram, and float32's 7 significant digits are far below the clock's resolution;
+* counts: ticks, overruns, label_anomaly ticks, missing tick indices (gaps), events by kind.
+
+All figures are SI except the ``*_deg`` ones, which are for people reading the summary.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from exoapp.runtime.signals import SLICES
+
+F64 = NDArray[np.float64]
+
+SAFETY_PREFIX = "safety."
+MAX_SAFETY_EVENTS = 1000  # summary.json keeps at most this many safety events (events.jsonl has all)
+
+
+class _GrowingArray:
+    """An append-only float32 array with amortised O(1) appends (capacity doubles)."""
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self._data = np.empty(capacity, dtype=np.float32)
+        self._n = 0
+
+    def extend(self, values: F64) -> None:
+        n = len(values)
+        if self._n + n > len(self._data):
+            new = np.empty(max(2 * len(self._data), self._n + n), dtype=np.float32)
+            new[: self._n] = self._data[: self._n]
+            self._data = new
+        self._data[self._n : self._n + n] = values
+        self._n += n
+
+    def values(self) -> NDArray[np.float32]:
+        return self._data[: self._n]
+
+
+def _col(rows: F64, name: str) -> F64:
+    return rows[:, SLICES[name].start]
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no NaN: an undefined figure is written as null."""
+    return float(x) if math.isfinite(x) else None
+
+
+def _finite_list(x: F64) -> list[float | None]:
+    return [_finite(float(v)) for v in x]
+
+
+class SummaryAccumulator:
+    """Running statistics of a session; ``update`` per batch, ``add_event`` per event.
+
+    ``q_limits_rad`` is ``(q_min, q_max)`` for the five joints; without it the range-of-motion
+    figure is ``None`` (unknown), not 0 (no violation).
+    """
+
+    def __init__(self, q_limits_rad: tuple[F64, F64] | None = None) -> None:
+        if q_limits_rad is not None:
+            lo, hi = (np.asarray(v, dtype=np.float64).reshape(-1) for v in q_limits_rad)
+            if lo.shape != (5,) or hi.shape != (5,):
+                raise ValueError(f"q_limits_rad must be two arrays of 5, got {lo.shape}, {hi.shape}")
+            self._limits: tuple[F64, F64] | None = (lo, hi)
+        else:
+            self._limits = None
+        self.ticks = 0
+        self.t_first = math.nan
+        self.t_last = math.nan
+        self.tick_first = -1
+        self.tick_last = -1
+        self.tick_gaps = 0  # tick indices missing from the recorded sequence
+        self.missed = 0
+        self.label_anomaly_ticks = 0
+        self._err_sq = np.zeros(5)
+        self._err_n = np.zeros(5, dtype=np.int64)
+        self._tau_sq = np.zeros(5)
+        self._tau_n = np.zeros(5, dtype=np.int64)
+        self._rom_max = np.zeros(5)
+        self._score_sum = 0.0
+        self._score_n = 0
+        self._late = _GrowingArray()
+        self._tick_s = _GrowingArray()
+        self.events = 0
+        self.events_by_kind: dict[str, int] = {}
+        self.safety_events: list[dict[str, Any]] = []
+
+    def update(self, rows: F64) -> None:
+        """Fold one batch of tick rows (n, N_COLUMNS) into the running figures."""
+        n = len(rows)
+        if n == 0:
+            return
+        t = _col(rows, "t")
+        tick = _col(rows, "tick").astype(np.int64)
+        if self.ticks == 0:
+            self.t_first = float(t[0])
+            self.tick_first = int(tick[0])
+            prev = int(tick[0]) - 1
+        else:
+            prev = self.tick_last
+        steps = np.diff(tick, prepend=prev)
+        self.tick_gaps += int(np.sum(np.clip(steps - 1, 0, None)))
+        self.t_last = float(t[-1])
+        self.tick_last = int(tick[-1])
+        self.ticks += n
+
+        q = rows[:, SLICES["q"]]
+        err = q - rows[:, SLICES["q_d"]]
+        # Tracking is judged while the mode is in control (safety state OK or CLAMPED), not during
+        # the closing safe stop, when q_d is frozen and the arm is lowered on purpose.
+        active = _col(rows, "safety_state") <= 1
+        ok = np.isfinite(err) & active[:, None]
+        self._err_sq += np.sum(np.where(ok, err, 0.0) ** 2, axis=0)
+        self._err_n += np.sum(ok, axis=0)
+        tau = rows[:, SLICES["tau_e"]]
+        ok = np.isfinite(tau)
+        self._tau_sq += np.sum(np.where(ok, tau, 0.0) ** 2, axis=0)
+        self._tau_n += np.sum(ok, axis=0)
+        if self._limits is not None:
+            lo, hi = self._limits
+            beyond = np.maximum(q - hi, lo - q)  # > 0 only outside the range
+            self._rom_max = np.fmax(self._rom_max, np.fmax.reduce(beyond, axis=0))  # NaN-safe
+
+        score = _col(rows, "anomaly_score")
+        ok = np.isfinite(score)
+        self._score_sum += float(np.sum(score[ok]))
+        self._score_n += int(np.sum(ok))
+        self.missed += int(np.count_nonzero(_col(rows, "overrun")))
+        self.label_anomaly_ticks += int(np.count_nonzero(_col(rows, "label_anomaly")))
+        self._late.extend(_col(rows, "late_s"))
+        self._tick_s.extend(_col(rows, "tick_s"))
+
+    def add_event(self, event: dict[str, Any]) -> None:
+        """Count an event; keep the safety ones (kind ``safety.*``) for the summary."""
+        kind = str(event.get("kind", ""))
+        self.events += 1
+        self.events_by_kind[kind] = self.events_by_kind.get(kind, 0) + 1
+        if kind.startswith(SAFETY_PREFIX) and len(self.safety_events) < MAX_SAFETY_EVENTS:
+            self.safety_events.append(dict(event))
+
+    def period_s(self) -> float:
+        """The tick period, from time and tick index (robust to dropped rows); NaN below 2 ticks."""
+        if self.ticks < 2 or self.tick_last == self.tick_first:
+            return math.nan
+        return (self.t_last - self.t_first) / (self.tick_last - self.tick_first)
+
+    def figures(self) -> dict[str, Any]:
+        """The computed part of ``summary.json`` (JSON-ready: NaN becomes null)."""
+        dt = self.period_s()
+        duration = 0.0 if self.ticks == 0 else self.t_last - self.t_first + (dt if math.isfinite(dt) else 0.0)
+        late = self._late.values()
+        tick_s = self._tick_s.values()
+
+        def f32(x: float) -> float | None:
+            # 7 significant digits: what float32 holds (2e-4, not 0.00019999999494757503).
+            return _finite(float(f"{x:.7g}"))
+
+        def pct(x: NDArray[np.float32], p: float) -> float | None:
+            x = x[np.isfinite(x)]
+            return f32(float(np.percentile(x, p))) if len(x) else None
+
+        def top(x: NDArray[np.float32]) -> float | None:
+            x = x[np.isfinite(x)]
+            return f32(float(np.max(x))) if len(x) else None
+
+        def rms(sq: F64, n: NDArray[np.int64], scale: float = 1.0) -> list[float | None]:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return _finite_list(np.sqrt(sq / n) * scale)
+
+        rom = None if self._limits is None else _finite_list(np.degrees(self._rom_max))
+        return {
+            "duration_s": float(duration),
+            "ticks": self.ticks,
+            "period_s": _finite(dt),
+            "tick_first": self.tick_first if self.ticks else None,
+            "tick_last": self.tick_last if self.ticks else None,
+            "tick_gaps": self.tick_gaps,
+            "loop": {
+                "late_p50_s": pct(late, 50),
+                "late_p99_s": pct(late, 99),
+                "late_max_s": top(late),
+                "missed": self.missed,
+                "tick_p50_s": pct(tick_s, 50),
+                "tick_p99_s": pct(tick_s, 99),
+                "tick_max_s": top(tick_s),
+            },
+            "tracking_rmse_deg": rms(self._err_sq, self._err_n, 180.0 / math.pi),
+            "rom_violation_max_deg": rom,
+            "tau_e_rms_Nm": rms(self._tau_sq, self._tau_n),
+            "anomaly_score_mean": _finite(self._score_sum / self._score_n) if self._score_n else None,
+            "label_anomaly_fraction": self.label_anomaly_ticks / self.ticks if self.ticks else None,
+            "events": self.events,
+            "events_by_kind": dict(sorted(self.events_by_kind.items())),
+            "safety_events": list(self.safety_events),
+        }

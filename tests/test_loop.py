@@ -1,0 +1,149 @@
+"""The control loop's timing logic, against a fake clock (no wall-clock noise)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from exoapp.backends.base import Command, Sensors
+from exoapp.config import AppConfig
+from exoapp.control.impedance import ImpedanceController
+from exoapp.control.safety import Safety, SafetyLimits, State
+from exoapp.modes.base import Mode, ModeContext, Reference, Worker
+from exoapp.robot.dynamics import Dynamics
+from exoapp.runtime.clock import SimClock
+from exoapp.runtime.loop import ControlLoop, EventQueue
+from exoapp.runtime.ring import RingBuffer
+from exoapp.runtime.signals import COLUMNS, N_COLUMNS
+
+
+class FakeBackend:
+    """Holds still; ``slow`` maps tick index -> seconds the write pretends to take."""
+
+    name = "fake"
+
+    def __init__(self, clock: SimClock, dt: float, slow: dict[int, float]) -> None:
+        self.clock, self.dt_s, self.slow = clock, dt, slow
+        self.s = Sensors()
+        self.s.q[:] = np.radians([-10, 20, 0, 30, 0])
+        self.writes = 0
+        self.enabled = True
+        self.truth_ = {"label_anomaly": False}
+
+    def read(self) -> Sensors:
+        return self.s
+
+    def write(self, cmd: Command) -> None:
+        self.clock.advance(self.slow.get(self.writes, 0.0))
+        self.writes += 1
+
+    def truth(self) -> dict[str, bool]:
+        return self.truth_
+
+    def enable(self) -> None: ...
+    def disable(self) -> None:
+        self.enabled = False
+
+    def estop(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class Still(Mode):
+    name = "still"
+
+    def enter(self, ctx: ModeContext) -> None: ...
+
+    def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
+        ref.q_d[:] = sensors.q
+
+
+def _loop(slow: dict[int, float], *, duration: float = 2.0, mode: Mode | None = None):  # type: ignore[no-untyped-def]
+    cfg = AppConfig()
+    dt = 1e-3
+    clock = SimClock()
+    be = FakeBackend(clock, dt, slow)
+    dyn = Dynamics.for_segments(0.3, 0.26)
+    ring = RingBuffer(5000, N_COLUMNS)
+    holder: dict[str, ControlLoop] = {}
+    ev = EventQueue(lambda: holder["l"].t, lambda: holder["l"].tick)
+    safety = Safety(SafetyLimits.from_config(cfg), dyn, dt, ev)
+    loop = ControlLoop(
+        backend=be,
+        mode=mode or Still(),
+        controller=ImpedanceController(cfg.controller, dyn, cfg.sea),
+        safety=safety,
+        clock=clock,
+        dt_s=dt,
+        ring=ring,
+        events=ev,
+        stop_time_s=0.5,
+    )
+    holder["l"] = loop
+    return loop, be, ring, ev
+
+
+def test_absolute_deadlines_and_overrun_count() -> None:
+    # Tick 100 takes 3.4 periods: ticks 101..103 start late, then the schedule catches up
+    # without shifting (no re-anchoring on "now").
+    loop, _be, ring, _ = _loop({100: 3.4e-3})
+    stats = loop.run(2.0)
+    rows = ring.drain()
+    late = rows[:, COLUMNS.index("late_s")]
+    assert stats.ticks == 2000 == len(rows)
+    np.testing.assert_allclose(late[101:104], [2.4e-3, 1.4e-3, 0.4e-3], atol=1e-9)
+    assert np.all(late[104:] == 0) and np.all(late[:101] == 0)
+    assert stats.missed == 2  # ticks late by more than half a period: 101 and 102
+    assert rows[:, COLUMNS.index("overrun")].sum() == 2
+
+
+def test_burst_of_overruns_keeps_every_tick() -> None:
+    loop, _, ring, _ = _loop({k: 1.5e-3 for k in range(500, 520)})
+    stats = loop.run(2.0)
+    rows = ring.drain()
+    assert len(rows) == 2000 and np.array_equal(rows[:, 1], np.arange(2000))
+    assert stats.missed > 0
+    # Time recorded is the schedule's, so the session stays exactly 2 s long.
+    assert rows[-1, 0] == 1.999
+
+
+def test_session_ends_in_a_safe_stop_within_its_duration() -> None:
+    loop, be, ring, ev = _loop({}, duration=2.0)
+    loop.run(2.0)
+    rows = ring.drain()
+    state = rows[:, COLUMNS.index("safety_state")]
+    assert state[0] == State.OK and state[-1] == State.STOPPED
+    kinds = [e[2] for e in ev.drain()]
+    assert kinds[:2] == ["safety.stop_request", "safety.stopped"]
+    assert not be.enabled  # drives disabled at the end
+
+
+def test_failing_mode_stops_the_robot_safely() -> None:
+    class Broken(Still):
+        def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
+            if t > 0.5:
+                raise RuntimeError("boom")
+            super().step(t, sensors, ref)
+
+    loop, _, _, ev = _loop({}, mode=Broken())
+    loop.run(5.0)
+    events = ev.drain()
+    assert events[0][2] == "safety.mode_fault" and "boom" in events[0][3]
+    assert loop.safety.done and loop.stats.ticks < 5000  # ended early, arm lowered
+
+
+def test_inline_worker_runs_at_its_period_in_fast_mode() -> None:
+    calls: list[float] = []
+    loop, _, _, _ = _loop({})
+    loop.add_worker(Worker("probe", 0.1, calls.append))
+    loop.run(1.0)
+    np.testing.assert_allclose(calls, np.arange(10) * 0.1, atol=1e-9)
+
+
+def test_ring_buffer_wraps_and_counts_drops() -> None:
+    r = RingBuffer(4, 2)
+    for i in range(3):
+        r.push(np.array([i, i]))
+    assert r.drain()[:, 0].tolist() == [0, 1, 2]
+    for i in range(3, 9):
+        r.push(np.array([i, i]))
+    assert r.dropped == 2
+    assert r.drain()[:, 0].tolist() == [3, 4, 5, 6]

@@ -1,0 +1,197 @@
+"""End-to-end sessions through the CLI: files, row counts, the recording, stops and kills."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from exoapp.cli import app
+from exoapp.sessions import readers
+
+ROOT = Path(__file__).resolve().parents[1]
+SESSION_FILES = (
+    "recording.rrd",
+    "signals.parquet",
+    "summary.json",
+    "config.toml",
+    "scenario.toml",
+    "events.jsonl",
+    "robot.urdf",
+)
+
+
+def _only_session(root: Path) -> Path:
+    found = [p for p in root.iterdir() if p.is_dir()]
+    assert len(found) == 1, found
+    return found[0]
+
+
+@pytest.fixture(scope="module")
+def hold_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("sessions")
+    res = CliRunner().invoke(
+        app, ["run", "--mode", "hold", "--duration", "10", "--fast", "--sessions", str(root), "--quiet"]
+    )
+    assert res.exit_code == 0, res.output
+    return _only_session(root)
+
+
+def test_hold_10s_fast_writes_10000_rows_and_every_file(hold_session: Path) -> None:
+    for name in SESSION_FILES:
+        assert (hold_session / name).exists(), name
+    table = readers.read_signals(hold_session)
+    assert table.num_rows == 10_000
+    cols = set(table.column_names)
+    needed = {"t", "tick", "anomaly_score", "w", "late_s", "label_anomaly"}
+    for g, idx in (
+        ("q", range(1, 6)),
+        ("qd", range(1, 6)),
+        ("theta", range(3, 6)),
+        ("tau_e", range(1, 6)),
+        ("q_d", range(1, 6)),
+        ("q_r", range(1, 6)),
+        ("u", range(1, 6)),
+    ):
+        needed |= {f"{g}_{i}" for i in idx}
+    assert needed <= cols
+    assert np.array_equal(table["tick"].to_numpy(), np.arange(10_000))
+    s = readers.read_summary(hold_session)
+    assert s["ticks"] == 10_000 and s["duration_s"] == pytest.approx(10.0)
+    assert s["mode"] == "hold" and s["backend"] == "sim" and s["seed"] == 0
+    assert set(s["loop"]) >= {"late_p50_s", "late_p99_s", "late_max_s", "missed"}
+    assert len(s["tracking_rmse_deg"]) == 5 and len(s["rom_violation_max_deg"]) == 5
+    assert isinstance(s["safety_events"], list)
+    # Holding still with no patient pushing: the pose is kept to a small fraction of a degree.
+    assert max(s["tracking_rmse_deg"]) < 0.2
+
+
+def test_recording_holds_robot_model_and_joint_signals(hold_session: Path) -> None:
+    rrd = hold_session / "recording.rrd"
+    paths = readers.rrd_entity_paths(rrd)
+    assert any("link5" in p for p in paths), "the URDF's links are in the recording"
+    for j in range(1, 6):
+        assert f"/joints/j{j}/q" in paths
+    q1 = readers.rrd_scalars(rrd, "/joints/j1/q")
+    parquet_q1 = readers.signals_numpy(hold_session, ["q_1"])["q_1"]
+    assert len(q1) > 100
+    assert np.allclose(np.median(q1), np.median(parquet_q1), atol=1e-3)
+
+
+def test_session_listing(hold_session: Path) -> None:
+    res = CliRunner().invoke(app, ["sessions", str(hold_session.parent), "--json"])
+    assert res.exit_code == 0, res.output
+    items = json.loads(res.output)
+    assert items[0]["mode"] == "hold"
+
+
+def test_modes_lists_the_builtin_plugins() -> None:
+    res = CliRunner().invoke(app, ["modes"])
+    assert res.exit_code == 0 and "hold" in res.output
+
+
+def test_unknown_mode_is_one_clear_line(tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["run", "--mode", "nosuch", "--sessions", str(tmp_path), "--quiet"])
+    assert res.exit_code == 2
+    assert "no mode named 'nosuch'" in res.output and "Traceback" not in res.output
+    assert not any(tmp_path.iterdir()), "nothing written for a run that could not start"
+
+
+def _start_run(root: Path, duration: float) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "exoapp.cli",
+            "run",
+            "--mode",
+            "hold",
+            "--duration",
+            str(duration),
+            "--realtime",
+            "--sessions",
+            str(root),
+            "--quiet",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+
+
+def _wait_for_rows(root: Path, rows: int, timeout: float = 60.0) -> Path:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        dirs = [p for p in root.iterdir() if p.is_dir()] if root.exists() else []
+        if dirs:
+            parts = readers.signal_parts(dirs[0])
+            if len(parts) >= 2:
+                try:
+                    if readers.read_signals(dirs[0]).num_rows >= rows:
+                        return dirs[0]
+                except Exception:
+                    pass
+        time.sleep(0.2)
+    raise AssertionError("the run never got going")
+
+
+def test_sigkill_partway_leaves_readable_files(tmp_path: Path) -> None:
+    proc = _start_run(tmp_path, 30.0)
+    try:
+        session = _wait_for_rows(tmp_path, 3000)
+        n_seen = readers.read_signals(session).num_rows
+        t_seen = time.monotonic()
+        time.sleep(1.5)
+        os.kill(proc.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    time.sleep(2.0)  # the recorder process notices its parent is gone and writes what it holds
+    # At the kill the 1 kHz task had run at least n_seen + 1000 * (t_kill - t_seen) ticks;
+    # the files may miss at most the last second of them.
+    ran_at_least = n_seen + int(1000 * (t_kill - t_seen))
+    table = readers.read_signals(session)
+    ticks = table["tick"].to_numpy()
+    assert np.array_equal(ticks, np.arange(len(ticks))), "a contiguous prefix from tick 0"
+    assert len(ticks) >= ran_at_least - 1000, (len(ticks), ran_at_least)
+    rrd = session / "recording.rrd"
+    q = readers.rrd_series(rrd, "/joints/j1/q", "time")
+    assert len(q[0]) > 0
+    # The recording is at most one flush behind the Parquet rows (both within the last second).
+    assert q[0].max() >= table["t"].to_numpy().max() - 1.0
+    # The session is listed as incomplete, not as a crash.
+    info = readers.session_info(session)
+    assert info.status != "complete"
+
+
+def test_sigint_stops_safely_and_completes_files(tmp_path: Path) -> None:
+    proc = _start_run(tmp_path, 30.0)
+    try:
+        session = _wait_for_rows(tmp_path, 2000)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err.decode()
+    s = readers.read_summary(session)
+    assert s["status"] == "complete"
+    assert s["ticks"] < 30_000  # stopped early
+    kinds = [e["kind"] for e in readers.read_events(session)]
+    assert "operator.stop" in kinds and "safety.stop_request" in kinds and "safety.stopped" in kinds
+    table = readers.read_signals(session)
+    state = table["safety_state"].to_numpy()
+    u = np.stack([table[f"u_{i}"].to_numpy() for i in range(1, 6)], 1)
+    assert state[-1] == 3  # stopped
+    assert np.abs(u[-1]).max() < 1e-9  # torque ramped down to zero
+    assert len(table) == s["ticks"]
