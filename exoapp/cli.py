@@ -56,6 +56,9 @@ def run(
     sessions: Annotated[Path, typer.Option(help="folder for session recordings")] = Path("sessions"),
     gui: Annotated[bool, typer.Option(help="open the PyBullet GUI")] = False,
     config: Annotated[Path | None, typer.Option(help="config TOML (docs/config.md)")] = None,
+    friction: Annotated[
+        Path | None, typer.Option(help="friction calibration TOML from `exoapp calibrate friction`")
+    ] = None,
     option: Annotated[list[str] | None, typer.Option(help="mode option key=value (repeatable)")] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
@@ -76,6 +79,7 @@ def run(
             gui=gui,
             config=config,
             mode_options=_parse_options(option or []),
+            overrides={"controller": {"friction_file": str(friction)}} if friction else {},
         )
         if quiet:
             path = run_session(opts)

@@ -154,6 +154,36 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The safety layer (exoapp/control/safety.py, docs/safety.md)."""
+
+    tau_e_max_Nm: tuple[float, ...] = param(
+        (15.0, 15.0, 10.0, 12.0, 6.0),
+        "N·m",
+        "interaction torque that stops the robot, joints 1-5",
+        lo=0,
+        lo_open=True,
+    )
+    soft_margin_deg: float = param(
+        5.0, "deg", "virtual wall starts this far inside a range limit", lo=0, hi=20
+    )
+    wall_K_Nm_rad: float = param(60.0, "N·m/rad", "virtual-wall stiffness", lo=0, hi=500)
+    wall_D_Nms_rad: float = param(2.0, "N·m·s/rad", "virtual-wall damping (moving further in)", lo=0, hi=20)
+    rom_tolerance_deg: float = param(3.0, "deg", "excursion beyond a limit that stops the robot", lo=0, hi=10)
+    stale_s: float = param(0.01, "s", "a sensor older than this stops the robot", lo=0, lo_open=True, hi=1.0)
+    jump_deg: float = param(
+        3.0,
+        "deg",
+        "a joint reading that moves more than this in one tick is implausible and stops the robot",
+        lo=0.1,
+        hi=30,
+    )
+    ramp_s: float = param(0.25, "s", "blend from the active command into the compliant hold", lo=0.01, hi=5)
+    hold_damping_Nms_rad: float = param(3.0, "N·m·s/rad", "damping of the compliant hold", lo=0, hi=30)
+    release_s: float = param(1.0, "s", "the hold's torque ramps to zero over this at the end", lo=0.01, hi=10)
+
+
+@dataclass(frozen=True)
 class RecorderConfig:
     flush_period_s: float = param(0.5, "s", "ring buffer -> Parquet/Rerun flush period", lo=0.02, hi=1.0)
     ring_s: float = param(8.0, "s", "ring-buffer capacity in seconds of ticks", lo=1.0, hi=120)
@@ -175,6 +205,7 @@ class AppConfig:
     sea: SeaConfig = field(default_factory=SeaConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
 
     def check(self, source: str = "") -> None:
@@ -216,6 +247,7 @@ _LENGTHS = {  # expected lengths of tuple fields, by field name
     "stiffness_Nm_rad": 3,
     "rotor_inertia_kgm2": 3,
     "motor_tau_max_Nm": 3,
+    "tau_e_max_Nm": 5,
     "motor_speed_max_rad_s": 3,
     "a_Nm": 3,
     "b_Nm": 3,

@@ -44,9 +44,9 @@ def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
 
 @pytest.mark.parametrize("name", builtin_scenarios())
 def test_every_shipped_scenario_loads(name: str, tmp_path: Path) -> None:
-    s = load_scenario(name)
-    if s.motion.KIND == "ueadl" and not _have_ueadl():  # pragma: no cover
+    if "ueadl" in name and not _have_ueadl():  # pragma: no cover
         pytest.skip("UE-ADL dataset not available")
+    s = load_scenario(name)
     world = s.build(np.random.default_rng(0))
     q, qd = np.empty(5), np.empty(5)
     world.motion.at(1.0, q, qd)
@@ -218,6 +218,8 @@ def test_loader_rejects(tmp_path: Path, extra: str, key: str, match: str) -> Non
     ],
 )
 def test_loader_rejects_tables(tmp_path: Path, table: str, key: str, match: str) -> None:
+    if "ueadl:" in table and not _have_ueadl():  # pragma: no cover
+        pytest.skip("UE-ADL dataset not available (the error would name the dataset instead)")
     path = write(tmp_path, table)
     with pytest.raises(ConfigError, match=match) as e:
         load_scenario(path)

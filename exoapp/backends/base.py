@@ -42,6 +42,7 @@ class Sensors:
     age_tau_e_s: Vec = field(default_factory=lambda: _z(5))
     age_q_h_s: float = float("inf")
     faults: list[str] = field(default_factory=list)  # device faults reported by the backend
+    estop: bool = False  # the hardware emergency-stop input (button, drive's own stop), latched
 
 
 class DriveMode(enum.IntEnum):

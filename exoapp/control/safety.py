@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from exoapp.backends.base import Command, DriveMode, Sensors
 from exoapp.config import AppConfig
 from exoapp.robot.dynamics import Dynamics
+from exoapp.robot.limits import PAIR_LIMITS, PairLimit
 
 Vec = NDArray[np.float64]
 
@@ -49,6 +50,7 @@ class Flag(enum.IntFlag):
     COLLISION = 512
     MODE_FAULT = 1024  # the mode or a worker failed
     BACKEND_FAULT = 2048
+    IMPLAUSIBLE = 4096  # a reading jumped further in one tick than the joint can move
 
 
 STOP_FLAGS = (
@@ -59,6 +61,7 @@ STOP_FLAGS = (
     | Flag.NONFINITE
     | Flag.STOP_REQUEST
     | Flag.COLLISION
+    | Flag.IMPLAUSIBLE
     | Flag.MODE_FAULT
     | Flag.BACKEND_FAULT
 )
@@ -84,19 +87,30 @@ class SafetyLimits:
     wall_D: float = 2.0  # N·m·s/rad, damping of the wall while inside it
     rom_tolerance: float = math.radians(3.0)  # rad beyond the limit before stopping
     stale_s: float = 0.01  # a sensor older than this stops the robot
+    jump: float = math.radians(3.0)  # rad in one tick: implausible
     ramp_s: float = 0.25  # blend from the active command into the compliant hold
     hold_damping: float = 3.0  # N·m·s/rad, compliant hold
     release_s: float = 1.0  # hold torque ramps to zero over this at session end
+    pairs: tuple[PairLimit, ...] = PAIR_LIMITS
 
     @classmethod
     def from_config(cls, cfg: AppConfig) -> SafetyLimits:
-        r = cfg.robot
+        r, sc = cfg.robot, cfg.safety
         return cls(
             q_min=np.radians(r.q_min_deg),
             q_max=np.radians(r.q_max_deg),
             qd_max=np.asarray(r.qd_max_rad_s),
             tau_max=np.asarray(r.tau_max_Nm),
-            tau_e_max=np.array([15.0, 15.0, 10.0, 12.0, 6.0]),
+            tau_e_max=np.asarray(sc.tau_e_max_Nm),
+            soft_margin=math.radians(sc.soft_margin_deg),
+            wall_K=sc.wall_K_Nm_rad,
+            wall_D=sc.wall_D_Nms_rad,
+            rom_tolerance=math.radians(sc.rom_tolerance_deg),
+            stale_s=sc.stale_s,
+            jump=math.radians(sc.jump_deg),
+            ramp_s=sc.ramp_s,
+            hold_damping=sc.hold_damping_Nms_rad,
+            release_s=sc.release_s,
         )
 
 
@@ -123,6 +137,8 @@ class Safety:
         self._wall_on = False
         self._out = np.zeros(5)
         self._dist = np.zeros(5)
+        self._q_prev = np.zeros(5)
+        self._have_prev = False
         self._soft_lo = limits.q_min + limits.soft_margin
         self._soft_hi = limits.q_max - limits.soft_margin
         self.cmd = Command()
@@ -203,7 +219,21 @@ class Safety:
         if s.faults:
             flags |= F_BACKEND
             self.request_stop("backend fault: " + "; ".join(s.faults), Flag.BACKEND_FAULT)
+        if s.estop:
+            self.estop("hardware emergency stop input")
+            return self.apply(t, s, u)
         wall = self._wall
+        if finite:
+            if self._have_prev and float(np.abs(q - self._q_prev).max()) > lim.jump:
+                j = int(np.argmax(np.abs(q - self._q_prev)))
+                flags |= F_IMPLAUSIBLE
+                self.request_stop(
+                    f"joint {j + 1} reading jumped {math.degrees(q[j] - self._q_prev[j]):.1f} deg in one "
+                    f"tick (limit {math.degrees(lim.jump):.1f})",
+                    Flag.IMPLAUSIBLE,
+                )
+            self._q_prev[:] = q
+            self._have_prev = True
         if finite:
             if float((np.abs(qd) - lim.qd_max).max()) > 0.0:
                 j = int(np.argmax(np.abs(qd) - lim.qd_max))
@@ -239,6 +269,23 @@ class Safety:
             elif self._wall_on:
                 wall[:] = 0.0
             self._wall_on = dmin < 0.0
+            # Joint-pair (self-collision) limits: the same wall along the half-plane's normal.
+            for pl in lim.pairs:
+                m = pl.margin_rad(q)
+                if m < lim.soft_margin:
+                    if m < -lim.rom_tolerance:
+                        flags |= F_COLLISION
+                        self.request_stop(
+                            f"{pl.name}: joints {pl.i + 1} and {pl.j + 1} at "
+                            f"{math.degrees(q[pl.i]):.1f}, {math.degrees(q[pl.j]):.1f} deg",
+                            Flag.COLLISION,
+                        )
+                    n = pl.normal
+                    vn = float(n @ qd)
+                    push = lim.wall_K * (lim.soft_margin - m) + (lim.wall_D * vn if vn > 0 else 0.0)
+                    wall -= push * n
+                    self._wall_on = True
+                    flags |= F_ROM_SOFT
         else:
             wall[:] = 0.0
         state = self.state  # a check above may have started a stop
@@ -250,8 +297,10 @@ class Safety:
             if finite:
                 hold[:] = self.dyn.gravity(q)
                 hold -= lim.hold_damping * qd
-            else:
-                hold[:] = 0.0
+            else:  # hold the arm where it was last seen: a NaN must not drop it
+                q_ok = np.where(np.isfinite(q), q, self._q_prev)
+                hold[:] = self.dyn.gravity(q_ok) if self._have_prev else 0.0
+                hold -= lim.hold_damping * np.where(np.isfinite(qd), qd, 0.0)
             if state == State.STOPPING:
                 self._alpha = max(0.0, self._alpha - self.dt / lim.ramp_s)
                 if finite:
@@ -295,3 +344,5 @@ F_TAU_E = int(Flag.TAU_E)
 F_STALE = int(Flag.STALE)
 F_NONFINITE = int(Flag.NONFINITE)
 F_BACKEND = int(Flag.BACKEND_FAULT)
+F_COLLISION = int(Flag.COLLISION)
+F_IMPLAUSIBLE = int(Flag.IMPLAUSIBLE)

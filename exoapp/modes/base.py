@@ -11,7 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +32,6 @@ class Reference:
     qd_d: Vec = field(default_factory=lambda: np.zeros(5))
     qdd_d: Vec = field(default_factory=lambda: np.zeros(5))
     anomaly_score: float = 0.0  # latest s for w(s); 0 where no detector runs
-    transparent: bool = False  # True: the controller runs the transparent law, eqs. (47)-(48)
 
 
 @dataclass
@@ -43,6 +42,19 @@ class Worker:
     name: str
     period_s: float
     fn: Callable[[float], None]  # called with the current control time
+
+
+class Controller(Protocol):
+    """A control law the loop calls every tick (the impedance controller, or a mode's own)."""
+
+    z: Vec  # impedance vector (or the law's own tracking variable), recorded per tick
+    w: float  # impedance weighting w(s), recorded per tick
+
+    def step(
+        self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec, s: float = 0.0
+    ) -> Vec:
+        """Return u (N·m): joint torque for joints 1-2, motor torque for SEA joints 3-5."""
+        ...
 
 
 @dataclass
@@ -56,6 +68,9 @@ class ModeContext:
     rng: np.random.Generator
     log_event: Callable[..., None]  # (kind, message, **extra)
     add_worker: Callable[[Worker], None]
+    controller: Controller  # the session's impedance controller (eqs. 3, 4, 45)
+    friction: Any  # the calibrated FrictionModel, or None
+    set_controller: Callable[[Controller], None]  # a mode with its own law (transparent) sets it
 
 
 class Mode(ABC):

@@ -20,6 +20,7 @@ JOINT_NAMES = ("joint0", "joint1", "joint2", "joint3", "joint4", "joint5")
 ACTIVE_JOINTS = JOINT_NAMES[1:]
 LINK_NAMES = ("link0", "link1", "link2", "link3", "link4", "link5")
 TOTAL_MASS_KG = 7.78  # Table 2, frame excluded
+HARD_STOP_MARGIN_DEG = 10.0  # mechanical stops beyond Table 3's range
 
 
 @dataclass(frozen=True)
@@ -102,8 +103,11 @@ def generate_urdf(
             f'    <visual><origin xyz="{_fmt(b.com)}"/><geometry>{geom}</geometry></visual>\n'
             f"  </link>"
         )
-    lo = (-0.35, *(math.radians(x) for x in TABLE3_Q_MIN_DEG))
-    hi = (0.35, *(math.radians(x) for x in TABLE3_Q_MAX_DEG))
+    # The URDF's limits are the mechanical hard stops, HARD_STOP_MARGIN_DEG beyond Table 3's motion
+    # range: the software range (safety layer) acts first, the stops only if software fails.
+    m = HARD_STOP_MARGIN_DEG
+    lo = (-0.35, *(math.radians(x - m) for x in TABLE3_Q_MIN_DEG))
+    hi = (0.35, *(math.radians(x + m) for x in TABLE3_Q_MAX_DEG))
     effort = (0.0, *TABLE2_TAU_MAX_NM)
     for i, (name, parent, child, axis, origin) in enumerate(_joints(upper_arm_m)):
         if i == 0 and joint0_fixed_rad is not None:

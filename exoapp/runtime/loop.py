@@ -25,9 +25,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from exoapp.backends.base import Backend, DriveMode
-from exoapp.control.impedance import ImpedanceController
 from exoapp.control.safety import Safety, State
-from exoapp.modes.base import Mode, Reference, Worker
+from exoapp.modes.base import Controller, Mode, Reference, Worker
 from exoapp.runtime.clock import Clock
 from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import TickRecord
@@ -66,7 +65,7 @@ class ControlLoop:
         *,
         backend: Backend,
         mode: Mode,
-        controller: ImpedanceController,
+        controller: Controller,
         safety: Safety,
         clock: Clock,
         dt_s: float,
@@ -91,11 +90,16 @@ class ControlLoop:
         self.tick = 0
         self.t = 0.0
         self._truth = backend.truth()
+        self._estop_sent = False
         self._threads: list[threading.Thread] = []
 
     # ---------------------------------------------------------------- workers
     def add_worker(self, w: Worker) -> None:
         self.workers.append(w)
+
+    def set_controller(self, ctrl: Controller) -> None:
+        """Replace the control law (before the first tick; a mode's ``enter`` may call it)."""
+        self.ctrl = ctrl
 
     def _start_worker_threads(self) -> None:
         for w in self.workers:
@@ -174,6 +178,9 @@ class ControlLoop:
                     s.q, s.qd, s.thetad, s.tau_e, ref.q_d, ref.qd_d, ref.qdd_d, ref.anomaly_score
                 )
                 cmd = self.safety.apply(t, s, u)
+                if self.safety.state == State.ESTOPPED and not self._estop_sent:
+                    self.backend.estop()  # drives off at the backend too, latched
+                    self._estop_sent = True
                 self.backend.write(cmd)
                 # ---- record
                 rec.set("t", wake - t0 if realtime else t)

@@ -24,12 +24,13 @@ from typing import Any
 import numpy as np
 
 from exoapp.backends.base import Backend
+from exoapp.backends.faults import Fault, FaultyBackend
 from exoapp.backends.sim.scenario import Scenario, default_scenario, load_scenario
 from exoapp.config import AppConfig, load_config, to_dict
 from exoapp.control.impedance import FrictionModel, ImpedanceController
 from exoapp.control.safety import Safety, SafetyLimits
 from exoapp.errors import ExoappError
-from exoapp.modes.base import ModeContext
+from exoapp.modes.base import Mode, ModeContext
 from exoapp.modes.registry import load_mode
 from exoapp.robot.dynamics import Dynamics
 from exoapp.robot.urdf import generate_urdf
@@ -41,7 +42,7 @@ from exoapp.runtime.signals import N_COLUMNS
 
 @dataclass
 class RunOptions:
-    mode: str = "hold"
+    mode: str | type[Mode] = "hold"  # a registered name, or a Mode subclass (Python API, tests)
     backend: str = "sim"
     duration_s: float | None = None  # s; None: the scenario's duration_s
     seed: int = 0
@@ -52,6 +53,7 @@ class RunOptions:
     config: Path | None = None
     mode_options: dict[str, Any] = field(default_factory=dict)
     overrides: dict[str, Any] = field(default_factory=dict)  # config overrides, nested dict
+    faults: list[Fault] = field(default_factory=list)  # injected sensor faults (tests, reliability)
 
 
 Progress = Callable[[float, float], None]  # (control time s, duration s)
@@ -114,18 +116,17 @@ def open_backend(
         from exoapp.backends.sim.backend import SimBackend
 
         world = scenario.make_world(cfg, np.random.default_rng(rng_seed + 1))
-        return SimBackend(cfg, world=world, q0=q0, seed=rng_seed)
+        sim = SimBackend(cfg, world=world, q0=q0, seed=rng_seed)
+        return FaultyBackend(sim, opts.faults) if opts.faults else sim
     raise ExoappError(
         f"backend {opts.backend!r} is not available",
         hint="use --backend sim (the CAN backend has its own issue)",
     )
 
 
-def build_controller(cfg: AppConfig, dyn: Dynamics) -> ImpedanceController:
-    friction = (
-        FrictionModel.load(Path(cfg.controller.friction_file)) if cfg.controller.friction_file else None
-    )
-    return ImpedanceController(cfg.controller, dyn, cfg.sea, friction)
+def load_friction(cfg: AppConfig) -> FrictionModel | None:
+    """The calibrated friction model named by the config, or None (no compensation)."""
+    return FrictionModel.load(Path(cfg.controller.friction_file)) if cfg.controller.friction_file else None
 
 
 def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
@@ -133,18 +134,20 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
     cfg = load_config(opts.config, {**opts.overrides, **({"sim": {"gui": True}} if opts.gui else {})})
     scenario = load_scenario(opts.scenario) if opts.scenario else default_scenario()
     cfg = scenario.apply_to(cfg)
-    mode_cls = load_mode(opts.mode)
+    mode_cls = load_mode(opts.mode) if isinstance(opts.mode, str) else opts.mode
+    mode_name = opts.mode if isinstance(opts.mode, str) else (mode_cls.name or mode_cls.__name__.lower())
     mode = mode_cls()
     duration_s = scenario.duration_s if opts.duration_s is None else opts.duration_s
     if not (duration_s > 0 and math.isfinite(duration_s)):
         raise ExoappError(f"--duration {duration_s}: must be a positive number of seconds")
     dt = 1.0 / cfg.loop.rate_hz
     dyn = Dynamics.for_segments(cfg.robot.upper_arm_m, cfg.robot.forearm_m, cfg.robot.joint0_rad)
-    controller = build_controller(cfg, dyn)
+    friction = load_friction(cfg)
+    controller = ImpedanceController(cfg.controller, dyn, cfg.sea, friction)
     q0 = scenario.start_pose()
     limits = SafetyLimits.from_config(cfg)
     meta = {
-        "mode": opts.mode,
+        "mode": mode_name,
         "backend": opts.backend,
         "seed": opts.seed,
         "clock": "realtime" if opts.realtime else "fast",
@@ -154,7 +157,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
     }
     create_kwargs = dict(
         root=Path(opts.sessions_dir),
-        mode=opts.mode,
+        mode=mode_name,
         urdf_text=generate_urdf(
             cfg.robot.upper_arm_m, cfg.robot.forearm_m, joint0_fixed_rad=cfg.robot.joint0_rad
         ),
@@ -206,6 +209,9 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 rng=np.random.default_rng(opts.seed + 2),
                 log_event=events,
                 add_worker=loop.add_worker,
+                controller=controller,
+                friction=friction,
+                set_controller=loop.set_controller,
             )
             mode.enter(ctx)
 

@@ -1,0 +1,186 @@
+"""Every safety event triggers, stops the robot safely and is recorded (events, flags, summary).
+
+Each case runs a real session in the simulator (fast clock, the recorder process, the files), with
+the fault made either physically (a patient's push), by a misbehaving mode, or by corrupting what
+the sensors report (exoapp.backends.faults).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from exoapp.backends.base import Sensors
+from exoapp.backends.faults import Fault
+from exoapp.control.safety import Flag, State
+from exoapp.modes.base import Mode, ModeContext, Reference
+from exoapp.runtime.session import RunOptions, run_session
+from exoapp.sessions import readers
+
+
+class GoTo(Mode):
+    """Moves q_d smoothly from the start pose to a target (deg) over 1 s: a mode gone wrong."""
+
+    name = "goto"
+    target_deg: tuple[float, ...] = (0.0,) * 5
+
+    def enter(self, ctx: ModeContext) -> None:
+        self.q0 = ctx.sensors.q.copy()
+        self.q1 = np.radians(self.target_deg)
+
+    def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
+        a = min(1.0, t)
+        s = a * a * (3 - 2 * a)
+        ref.q_d[:] = self.q0 + s * (self.q1 - self.q0)
+        ref.q_r[:] = ref.q_d
+        ref.qd_d[:] = 0.0
+
+
+def _run(tmp_path: Path, **kw: Any) -> tuple[Path, dict[str, Any], dict[str, np.ndarray]]:
+    if "scenario" not in kw:  # no patient: the robot alone, so only the fault under test acts
+        kw["scenario"] = tmp_path / "no-patient.toml"
+        kw["scenario"].write_text('name = "no-patient"\n[patient]\nkind = "none"\n')
+    opts = RunOptions(sessions_dir=tmp_path / "s", duration_s=kw.pop("duration_s", 4.0), seed=1, **kw)
+    path = run_session(opts)
+    cols = (
+        ["t", "safety_state", "safety_flags"]
+        + [f"u_{i}" for i in range(1, 6)]
+        + [f"q_{i}" for i in range(1, 6)]
+        + [f"qd_{i}" for i in range(1, 6)]
+    )
+    return path, readers.read_summary(path), readers.signals_numpy(path, cols)
+
+
+def _assert_stopped_safely(
+    summary: dict[str, Any],
+    sig: dict[str, np.ndarray],
+    flag: Flag,
+    kind: str,
+    *,
+    within_s: float,
+    estop: bool = False,
+) -> None:
+    kinds = [e["kind"] for e in summary["safety_events"]]
+    assert kind in kinds, kinds
+    first = next(e for e in summary["safety_events"] if e["kind"] == kind)
+    bits = sig["safety_flags"].astype(int)
+    flagged = np.nonzero(bits & int(flag))[0]
+    assert len(flagged) > 0, "the flag is recorded in signals.parquet"
+    t = sig["t"]
+    state = sig["safety_state"]
+    if estop:  # torque off in the same tick, and the session ends there
+        off = state == State.ESTOPPED
+        assert off.any() and off[-1]
+        assert t[np.argmax(off)] - first["t"] <= 0.002
+        assert np.abs(np.stack([sig[f"u_{i}"] for i in range(1, 6)], 1)[off]).max() == 0.0
+        return
+    stopped = np.nonzero(state == State.STOPPED)[0]
+    assert len(stopped) > 0, "reached the compliant hold"
+    t_stop = t[stopped[0]]
+    assert t_stop - first["t"] <= within_s, (t_stop, first["t"])
+    u_end = np.array([sig[f"u_{i}"][-1] for i in range(1, 6)])
+    assert np.abs(u_end).max() < 1e-9, "torque ramped down to zero"
+    # The compliant hold keeps the arm from dropping: no joint moves fast during the stop.
+    during = (t >= first["t"]) & (state >= State.STOPPING)
+    qd = np.stack([sig[f"qd_{i}"] for i in range(1, 6)], 1)[during]
+    assert np.abs(qd).max() < 3.0
+    assert summary["status"] == "complete"
+
+
+def test_range_of_motion_stop(tmp_path: Path) -> None:
+    class PastTheLimit(GoTo):
+        target_deg = (-10.0, 20.0, 0.0, 135.0, 0.0)  # joint 4 beyond Table 3's 120 deg
+
+    _, s, sig = _run(tmp_path, mode=PastTheLimit, overrides={"safety": {"wall_K_Nm_rad": 0.0}})
+    _assert_stopped_safely(s, sig, Flag.ROM, "safety.rom", within_s=0.3)
+    assert 0 < s["rom_violation_max_deg"][3] < 10.0
+
+
+def test_soft_wall_holds_a_mode_inside_the_range(tmp_path: Path) -> None:
+    class PastTheLimit(GoTo):
+        target_deg = (-10.0, 20.0, 0.0, 135.0, 0.0)
+
+    _, s, sig = _run(tmp_path, mode=PastTheLimit)
+    kinds = [e["kind"] for e in s["safety_events"]]
+    assert "safety.rom_soft" in kinds and "safety.rom" not in kinds
+    assert max(sig["q_4"]) < math.radians(120.0 + 3.0)
+
+
+def test_self_collision_pair_limit(tmp_path: Path) -> None:
+    class IntoTheFrame(GoTo):
+        target_deg = (28.0, -28.0, 0.0, 30.0, 0.0)  # adducted and extended: upper arm into frame
+
+    _, s, sig = _run(tmp_path, mode=IntoTheFrame, overrides={"safety": {"wall_K_Nm_rad": 0.0}})
+    _assert_stopped_safely(s, sig, Flag.COLLISION, "safety.collision", within_s=0.3)
+
+
+PUSH = """name = "push-at-1s"
+[patient]
+kind = "healthy"
+[motion]
+kind = "hold"
+start_deg = [-10.0, 20.0, 0.0, 60.0, 0.0]
+[[events]]
+kind = "push"
+start_s = 1.0
+end_s = 1.1
+joints = [4]
+torque_Nm = 8.0
+"""
+
+
+def _push(tmp_path: Path) -> Path:
+    p = tmp_path / "push.toml"
+    p.write_text(PUSH)
+    return p
+
+
+def test_velocity_limit(tmp_path: Path) -> None:
+    _, s, sig = _run(
+        tmp_path,
+        scenario=_push(tmp_path),
+        overrides={"robot": {"qd_max_rad_s": [2.0, 2.0, 2.5, 0.08, 3.0]}},
+        duration_s=3.0,
+    )
+    _assert_stopped_safely(s, sig, Flag.VELOCITY, "safety.velocity", within_s=0.3)
+
+
+def test_excessive_interaction_torque_stops(tmp_path: Path) -> None:
+    _, s, sig = _run(
+        tmp_path, scenario=_push(tmp_path), overrides={"safety": {"tau_e_max_Nm": [3.0] * 5}}, duration_s=3.0
+    )
+    _assert_stopped_safely(s, sig, Flag.TAU_E, "safety.tau_e", within_s=0.3)
+
+
+def test_torque_saturation_clamps_and_is_recorded(tmp_path: Path) -> None:
+    _, s, sig = _run(tmp_path, overrides={"robot": {"tau_max_Nm": [1.0] * 5}}, duration_s=2.0)
+    assert "safety.torque_sat" in [e["kind"] for e in s["safety_events"]]
+    u = np.stack([sig[f"u_{i}"] for i in range(1, 6)], 1)
+    assert np.abs(u).max() <= 1.0 + 1e-12
+    assert np.any(sig["safety_state"] == State.CLAMPED)
+
+
+@pytest.mark.parametrize(
+    ("fault", "flag", "kind"),
+    [
+        (Fault("stale", 1.0, joint=3), Flag.STALE, "safety.stale"),
+        (Fault("nan", 1.0, joint=2), Flag.NONFINITE, "safety.nonfinite"),
+        (Fault("jump", 1.0, 1.001, joint=4, value=0.2), Flag.IMPLAUSIBLE, "safety.implausible"),
+        (Fault("device_fault", 1.0, joint=5), Flag.BACKEND_FAULT, "safety.backend_fault"),
+    ],
+)
+def test_sensor_faults_stop(tmp_path: Path, fault: Fault, flag: Flag, kind: str) -> None:
+    _, s, sig = _run(tmp_path, faults=[fault], duration_s=3.0)
+    # Stale: detected once the data is older than stale_s (10 ms).
+    _assert_stopped_safely(s, sig, flag, kind, within_s=0.3)
+    first = next(e for e in s["safety_events"] if e["kind"] == kind)
+    assert 1.0 <= first["t"] <= 1.0 + 0.02
+
+
+def test_emergency_stop_input_cuts_torque_at_once(tmp_path: Path) -> None:
+    _, s, sig = _run(tmp_path, faults=[Fault("estop_input", 1.0)], duration_s=3.0)
+    _assert_stopped_safely(s, sig, Flag.ESTOP, "safety.estop", within_s=0.0, estop=True)
