@@ -121,6 +121,46 @@ def summary_line(s: dict[str, Any]) -> str:
     )
 
 
+@app.command("config")
+def config_cmd(
+    file: Annotated[Path | None, typer.Argument(help="a config TOML to check and resolve")] = None,
+    reference: Annotated[bool, typer.Option("--reference", help="print the reference (Markdown)")] = False,
+) -> None:
+    """Check a config file and print it resolved (with every default), or print the reference."""
+    import tomli_w
+
+    from exoapp.config import load_config, reference_markdown, to_dict
+
+    if reference:
+        typer.echo(reference_markdown(), nl=False)
+        return
+    try:
+        cfg = load_config(file)
+    except ExoappError as e:
+        _fail(e)
+        return
+    typer.echo(tomli_w.dumps(to_dict(cfg)), nl=False)
+
+
+@app.command()
+def bench(
+    as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False,
+    duration: Annotated[float, typer.Option(help="seconds of realtime control loop (and bare loop)")] = 60.0,
+    memory_duration: Annotated[float, typer.Option(help="seconds of the --fast memory session")] = 600.0,
+    mode: Annotated[str, typer.Option(help="mode to run in the control-loop measurement")] = "hold",
+    history: Annotated[Path, typer.Option(help="history file (JSON lines)")] = Path("sessions/bench-history.jsonl"),
+) -> None:
+    """Measure real-time performance against the bare machine (docs/performance.md)."""
+    from exoapp.bench import append_history, run_bench, table
+
+    def say(msg: str) -> None:
+        typer.echo(f"bench: {msg}", err=True)
+
+    result = run_bench(duration, memory_duration, mode, progress=say)
+    prev = append_history(result, history)
+    typer.echo(json.dumps(result, indent=2) if as_json else table(result, prev), nl=not as_json)
+
+
 @app.command()
 def modes() -> None:
     """List the training modes found through the `exoapp.modes` entry points."""
@@ -171,6 +211,13 @@ def view(session: Annotated[Path, typer.Argument(help="a session folder")]) -> N
 
     subprocess.Popen(cmd)
     typer.echo(f"opened {rrd} in the Rerun viewer")
+
+
+from exoapp.commands.calibrate import calibrate_app  # noqa: E402
+from exoapp.commands.evaluate import eval_app  # noqa: E402
+
+app.add_typer(calibrate_app, name="calibrate")
+app.add_typer(eval_app, name="eval")
 
 
 def main() -> None:  # pragma: no cover

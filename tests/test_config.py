@@ -64,3 +64,10 @@ def test_bad_values_are_rejected_naming_the_key(tmp_path: Path, text: str, key: 
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_reference_doc_is_current() -> None:
+    from exoapp.config import reference_markdown
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "config.md"
+    assert doc.read_text() == reference_markdown(), "regenerate: exoapp config --reference > docs/config.md"

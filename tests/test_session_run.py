@@ -195,3 +195,25 @@ def test_sigint_stops_safely_and_completes_files(tmp_path: Path) -> None:
     assert state[-1] == 3  # stopped
     assert np.abs(u[-1]).max() < 1e-9  # torque ramped down to zero
     assert len(table) == s["ticks"]
+
+
+def test_second_ctrl_c_is_an_emergency_stop(tmp_path: Path) -> None:
+    proc = _start_run(tmp_path, 30.0)
+    try:
+        session = _wait_for_rows(tmp_path, 2000)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)  # inside the 0.25 s blend into the hold
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err.decode()
+    kinds = [e["kind"] for e in readers.read_events(session)]
+    assert "safety.estop" in kinds
+    table = readers.read_signals(session)
+    state = table["safety_state"].to_numpy()
+    assert state[-1] == 4  # e-stopped
+    u = np.stack([table[f"u_{i}"].to_numpy() for i in range(1, 6)], 1)
+    assert np.abs(u[state == 4]).max() == 0.0
+    assert readers.read_summary(session)["status"] == "complete"

@@ -5,7 +5,7 @@
     w(s) = λ₁ tanh(−s/χ₁ + χ₂) + λ₂                                          (40)
     q̇_r = q̇_d − C_d⁻¹K_d (q − q_d) + C_d⁻¹ τ_e / w(s)                       (44)
     z   = q̇ − q̇_r                                                            (43)
-    u_s = −K_z z + S₂ᵀ Y(q̇)ζ̂ − τ_e − k_g sat(z/φ) + (M + B̄) q̈_r + C q̇_r + g  (45)
+    u_s = −K_z z + S₂ᵀ Y(q̇_d)ζ̂ − τ_e − k_g sat(z/φ) + (M + B̄) q̈_r + C q̇_r + g  (45)
 
 Sign of friction: the paper writes the disturbance as +S₂ᵀτ_f in (1) and compensates with −S₂ᵀτ̂_f;
 its fitted ζ (Table 8) is a torque *along* the motion, i.e. τ_f = −Y(q̇)ζ. We keep ζ in the paper's
@@ -16,14 +16,24 @@ Choices the paper leaves open (docs/control.md):
   need q̈_r = q̈_d − C_d⁻¹K_d(q̇ − q̇_d) (+ the τ̇_e/w term, dropped: τ_e is measured, noisy, and
   differentiating it would inject its noise at full gain).
 * sgn(z) is replaced by tanh(z/φ) (boundary layer φ = ``z_boundary``) to avoid chattering.
-* sgn(q̇) in Y(q̇) is tanh(q̇/v_ε) with v_ε = ``friction_v_eps`` for the same reason.
+* Friction compensation (39) is evaluated at the *desired* velocity, Y(q̇_d)ζ̂, by default
+  (``controller.friction_velocity``: ``desired`` | ``reference`` (q̇_r) | ``measured`` (q̇)). As a
+  feedforward it is free of sensor noise, it turns over at a reversal when the reference does (so
+  the drive helps the joint break away instead of waiting for it to move), and it leaves the
+  physical friction in the loop as the damping the SEAs need at the paper's K_v; compensating with
+  the measured q̇ cancels that damping. On the simulator (docs/control.md, "Which velocity drives
+  the compensation") Y(q̇_d) gives the lowest tracking error on every joint.
+* sgn(·) in Y is tanh(·/v_ε) with v_ε = ``friction_v_eps_rad_s`` (0.02 rad/s ≈ 1.1 deg/s, about
+  the slowest speed the calibration fits) for the same reason as the boundary layer; 0.01 rad/s
+  tracked no better, 0.05 rad/s tripled the elbow's error (docs/control.md).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +44,7 @@ from exoapp.errors import ConfigError
 from exoapp.robot.dynamics import Dynamics
 
 Vec = NDArray[np.float64]
+FRICTION_VELOCITIES = ("desired", "reference", "measured")  # ControllerConfig.friction_velocity
 
 
 def weighting(s: float, cfg: ControllerConfig) -> float:
@@ -49,12 +60,24 @@ class FrictionModel:
     bbar: tuple[float, float, float]
     cbar: tuple[float, float, float]
     v_eps: float = 0.02  # rad/s, width of the smooth sign
+    _zeta: Vec = field(init=False, repr=False, compare=False)  # rows ā, b̄, c̄ as arrays
+    _tmp: Vec = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_zeta", np.array([self.abar, self.bbar, self.cbar], dtype=float))
+        object.__setattr__(self, "_tmp", np.zeros(3))
 
     def torque(self, v: Vec, out: Vec) -> Vec:
-        """Y(q̇)ζ̂ (N·m along q̇), with tanh(v/v_ε) in place of sgn(v)."""
-        av = np.abs(v)
-        out[:] = np.asarray(self.abar) + np.asarray(self.bbar) * av + np.asarray(self.cbar) * av * av
-        out *= np.tanh(v / self.v_eps)
+        """Y(v)ζ̂ = (ā + b̄|v| + c̄v²)·tanh(v/v_ε) (N·m along v), written into ``out``."""
+        z, av = self._zeta, self._tmp
+        np.abs(v, out=av)
+        np.multiply(z[2], av, out=out)
+        out += z[1]
+        out *= av
+        out += z[0]  # Horner: ā + |v|(b̄ + c̄|v|)
+        np.divide(v, self.v_eps, out=av)
+        np.tanh(av, out=av)
+        out *= av
         return out
 
     @classmethod
@@ -93,7 +116,15 @@ class ImpedanceController:
     ) -> None:
         self.cfg = cfg
         self.dyn = dyn
-        self.friction = friction
+        if cfg.friction_velocity not in FRICTION_VELOCITIES:
+            raise ConfigError(
+                "controller.friction_velocity",
+                f"{cfg.friction_velocity!r} is not one of {', '.join(FRICTION_VELOCITIES)}",
+            )
+        self._friction_v = FRICTION_VELOCITIES.index(cfg.friction_velocity)
+        self.friction = (
+            dataclasses.replace(friction, v_eps=cfg.friction_v_eps_rad_s) if friction is not None else None
+        )
         self.C_d = np.asarray(cfg.C_d)
         self.K_d = np.asarray(cfg.K_d)
         self.K_v = np.asarray(cfg.K_v)
@@ -130,7 +161,8 @@ class ImpedanceController:
         u_s[:] = (M + self.Bbar) @ self.qdd_r + C @ qd_r + g - tau_e - self.K_z * self.z
         u_s -= cfg.k_g * np.tanh(self.z / cfg.z_boundary)
         if self.friction is not None:
-            u_s[2:] += self.friction.torque(qd[2:], self.tau_f_hat)
+            v = (qd_d, qd_r, qd)[self._friction_v]  # ``controller.friction_velocity``
+            u_s[2:] += self.friction.torque(v[2:], self.tau_f_hat)  # (39) in (45)
         np.multiply(-self.K_v, thetad - qd[2:], out=self.u_f)  # (4)
         self.u[:] = u_s
         self.u[2:] += self.u_f

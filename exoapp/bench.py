@@ -1,0 +1,377 @@
+"""``exoapp bench``: measured real-time performance of every part, against the bare machine.
+
+Everything is measured in one run on this machine, so that the figures compare with each other:
+
+1. the control loop: a realtime session, and in the same run a *bare loop* with the same scheduler
+   (the same WallClock, the same thread layout and switch interval, no work) for what the machine
+   itself gives; exoapp's lateness p99 is reported against the bare loop's;
+2. component costs (p50 and p99 in µs) of what runs inside the tick;
+3. the real-time factor of ``--fast`` sessions;
+4. memory: peak RSS over a long ``--fast`` session, sampled as it runs, and whether it grows;
+
+and figures for parts that do not exist yet are reported as ``null`` with the reason, never
+invented. Results go to stdout (a table, or JSON with ``--json``) and are appended to a history file
+so a regression shows against the last run on the same machine.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import gc
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exoapp.runtime.clock import WallClock
+
+NOT_YET = "not implemented yet (issue {n})"
+
+
+def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
+    return {
+        "p50": float(np.percentile(x, 50) * scale),
+        "p99": float(np.percentile(x, 99) * scale),
+        "p99_9": float(np.percentile(x, 99.9) * scale),
+        "max": float(np.max(x) * scale),
+    }
+
+
+def bare_loop(duration_s: float, rate_hz: float = 1000.0, spin_s: float = 200e-6,
+              switch_interval_s: float = 2e-4) -> dict[str, Any]:
+    """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else."""
+    clock = WallClock(spin_s)
+    dt = 1.0 / rate_hz
+    n = round(duration_s * rate_hz)
+    late = np.zeros(n)
+
+    def run() -> None:
+        t0 = clock.now()
+        for k in range(n):
+            d = t0 + k * dt
+            clock.sleep_until(d)
+            late[k] = clock.now() - d
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(switch_interval_s)
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        th = threading.Thread(target=run, name="bench-bare")
+        th.start()
+        th.join()
+    finally:
+        gc.unfreeze()
+        gc.enable()
+        sys.setswitchinterval(old)
+    return {"ticks": n, "late_s": _pct(late), "missed": int(np.sum(late > 0.5 * dt))}
+
+
+def _timeit(fn: Callable[[], object], n: int) -> dict[str, float]:
+    for _ in range(min(200, n)):
+        fn()
+    t = np.empty(n)
+    pc = time.perf_counter
+    for i in range(n):
+        t0 = pc()
+        fn()
+        t[i] = pc() - t0
+    return {"p50_us": float(np.percentile(t, 50) * 1e6), "p99_us": float(np.percentile(t, 99) * 1e6)}
+
+
+def component_costs(n: int = 20000) -> dict[str, Any]:
+    """Per-call costs of the tick's parts on realistic inputs (a recorded-like state)."""
+    from exoapp.backends.base import Sensors
+    from exoapp.config import AppConfig
+    from exoapp.control.impedance import ImpedanceController
+    from exoapp.control.safety import Safety, SafetyLimits
+    from exoapp.robot.dynamics import Dynamics
+    from exoapp.runtime.ring import RingBuffer
+    from exoapp.runtime.signals import N_COLUMNS, TickRecord
+
+    cfg = AppConfig()
+    dyn = Dynamics.for_segments(cfg.robot.upper_arm_m, cfg.robot.forearm_m)
+    ctrl = ImpedanceController(cfg.controller, dyn, cfg.sea)
+    safety = Safety(SafetyLimits.from_config(cfg), dyn, 1e-3, lambda *a, **k: None)
+    rng = np.random.default_rng(0)
+    s = Sensors()
+    s.q[:] = np.radians([-20.0, 40.0, 5.0, 60.0, 5.0])
+    s.qd[:] = rng.normal(0, 0.2, 5)
+    s.thetad[:] = s.qd[2:]
+    s.tau_e[:] = rng.normal(0, 0.5, 5)
+    q_d, qd_d, qdd_d = s.q + 0.01, np.zeros(5), np.zeros(5)
+
+    def dynamics() -> None:
+        dyn.mass_matrix(s.q)
+        dyn.coriolis_matrix(s.q, s.qd)
+        dyn.gravity(s.q)
+
+    def controller() -> None:
+        ctrl.step(s.q, s.qd, s.thetad, s.tau_e, q_d, qd_d, qdd_d, 0.0)
+
+    u = ctrl.step(s.q, s.qd, s.thetad, s.tau_e, q_d, qd_d, qdd_d, 0.0).copy()
+
+    def safety_apply() -> None:
+        safety.apply(0.0, s, u)
+
+    def control_total() -> None:  # controller + safety (dynamics included in the controller)
+        safety.apply(0.0, s, ctrl.step(s.q, s.qd, s.thetad, s.tau_e, q_d, qd_d, qdd_d, 0.0))
+
+    rec = TickRecord()
+    ring = RingBuffer(4096, N_COLUMNS)
+
+    def logging() -> None:  # what the loop does per tick to record every signal
+        rec.set("t", 0.0)
+        rec.set("tick", 1)
+        rec.q[:] = s.q
+        rec.qd[:] = s.qd
+        rec.theta[:] = s.theta
+        rec.thetad[:] = s.thetad
+        rec.tau_s[:] = s.tau_s
+        rec.tau_j[:] = s.tau_j
+        rec.tau_e[:] = s.tau_e
+        rec.q_h[:] = s.q_h
+        rec.q_r[:] = q_d
+        rec.q_d[:] = q_d
+        rec.qd_d[:] = qd_d
+        rec.z[:] = ctrl.z
+        rec.u[:] = u
+        for name in ("anomaly_score", "w", "late_s", "overrun", "safety_state", "safety_flags",
+                     "label_anomaly", "tick_s"):
+            rec.set(name, 0.0)
+        if ring.free() == 0:
+            ring.drain()
+        ring.push(rec.row)
+
+    return {
+        "dynamics_M_C_g": _timeit(dynamics, n),
+        "controller_tick": _timeit(controller, n),
+        "safety_layer": _timeit(safety_apply, n),
+        "controller_safety_dynamics": _timeit(control_total, n),
+        "logging_per_tick": _timeit(logging, n),
+        "refinement_qp": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=5)},
+        "predictor_32_samples": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=6)},
+        "detector_score": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=7)},
+    }
+
+
+def _rss_bytes(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children", encoding="ascii") as f:
+            return [int(x) for x in f.read().split()]
+    except OSError:
+        return []
+
+
+def session_run(mode: str, duration_s: float, realtime: bool, root: Path,
+                sample_memory: bool = False) -> tuple[dict[str, Any], list[tuple[float, int]]]:
+    """Run a session; return its summary and (t, RSS of this process + recorder) samples."""
+    from exoapp.runtime.session import RunOptions, run_session
+    from exoapp.sessions.readers import read_summary
+
+    samples: list[tuple[float, int]] = []
+    done = threading.Event()
+
+    def sampler() -> None:
+        t0 = time.monotonic()
+        me = os.getpid()
+        while not done.wait(0.5):
+            rss = _rss_bytes(me) + sum(_rss_bytes(c) for c in _children(me))
+            samples.append((time.monotonic() - t0, rss))
+
+    th = threading.Thread(target=sampler, daemon=True) if sample_memory else None
+    if th:
+        th.start()
+    try:
+        path = run_session(RunOptions(mode=mode, duration_s=duration_s, realtime=realtime,
+                                      sessions_dir=root, seed=0))
+    finally:
+        done.set()
+        if th:
+            th.join()
+    return read_summary(path), samples
+
+
+def tick_histogram(session_dir: Path) -> dict[str, Any]:
+    from exoapp.sessions.readers import signals_numpy
+
+    tick_s = signals_numpy(session_dir, ["tick_s"])["tick_s"]
+    edges_us = [0, 50, 100, 150, 200, 300, 500, 1000, 2000, 5000, float("inf")]
+    counts, _ = np.histogram(tick_s * 1e6, bins=edges_us)
+    return {"edges_us": edges_us[:-1] + ["inf"], "counts": counts.tolist()}
+
+
+def memory_figures(samples: list[tuple[float, int]]) -> dict[str, Any]:
+    if len(samples) < 4:
+        return {"peak_rss_MB": None, "growth_MB_per_min": None, "flat": None}
+    t = np.array([s[0] for s in samples])
+    rss = np.array([s[1] for s in samples]) / 2**20
+    half = t >= t[-1] / 2  # after warm-up: ring buffers full, caches filled
+    slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if half.sum() >= 3 else None
+    return {
+        "peak_rss_MB": float(rss.max()),
+        "rss_start_MB": float(rss[0]),
+        "rss_end_MB": float(rss[-1]),
+        "growth_MB_per_min": slope,
+        "flat": slope is not None and abs(slope) < 1.0,
+    }
+
+
+def run_bench(duration_s: float = 60.0, memory_s: float = 600.0, mode: str = "hold",
+              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    say = progress or (lambda msg: None)
+    out: dict[str, Any] = {
+        "machine": {
+            "hostname": platform.node(),
+            "cpu": _cpu_model(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+        },
+        "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "duration_s": duration_s,
+        "mode": mode,
+    }
+    with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
+        root = Path(d)
+        say(f"bare loop, {duration_s:.0f} s")
+        bare = bare_loop(duration_s)
+        say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
+        summary, _ = session_run(mode, duration_s, True, root / "rt")
+        session_dir = next((root / "rt").iterdir())
+        loop = summary["loop"]
+        late = {"p50": loop["late_p50_s"], "p99": loop["late_p99_s"], "max": loop["late_max_s"]}
+        from exoapp.sessions.readers import signals_numpy
+
+        late_all = signals_numpy(session_dir, ["late_s"])["late_s"]
+        late["p99_9"] = float(np.percentile(late_all, 99.9))
+        out["loop"] = {
+            "exoapp": {"late_s": late, "missed": loop["missed"], "ticks": summary["ticks"],
+                       "tick_s_histogram": tick_histogram(session_dir),
+                       "models_running": False,
+                       "note": "mirroring mode and both models: not implemented yet (issues 5-7); "
+                               f"measured with mode {mode!r}"},
+            "bare": bare,
+            "late_p99_ratio": (late["p99"] / bare["late_s"]["p99"]) if bare["late_s"]["p99"] > 0 else None,
+            "missed_beyond_bare": loop["missed"] - bare["missed"],
+        }
+        say("component costs")
+        out["components"] = component_costs()
+        say("--fast real-time factor")
+        fast, _ = session_run(mode, 20.0, False, root / "fast")
+        out["fast"] = {"realtime_factor_without_models": fast["realtime_factor"],
+                       "realtime_factor_with_models": None,
+                       "note_with_models": NOT_YET.format(n="6, 7")}
+        out["can"] = {"bus_load": None, "round_trip_s": None, "note": NOT_YET.format(n=9)}
+        say(f"memory over a {memory_s:.0f} s session (--fast)")
+        _, samples = session_run(mode, memory_s, False, root / "mem", sample_memory=True)
+        out["memory"] = {"session_s": memory_s, **memory_figures(samples)}
+    out["targets"] = targets(out)
+    return out
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def targets(r: dict[str, Any]) -> dict[str, Any]:
+    """The bench issue's targets, each with the measured figure and met/missed/not measured."""
+    c = r["components"]
+
+    def t(value: float | None, limit: float, less: bool = True) -> dict[str, Any]:
+        if value is None:
+            return {"value": None, "target": limit, "met": None}
+        return {"value": value, "target": limit, "met": value <= limit if less else value >= limit}
+
+    loop = r["loop"]
+    return {
+        "late_p99_ratio_max_2": t(loop["late_p99_ratio"], 2.0),
+        "missed_beyond_bare_0": t(float(loop["missed_beyond_bare"]), 0.0),
+        "controller_safety_dynamics_p99_us_max_150": t(c["controller_safety_dynamics"]["p99_us"], 150.0),
+        "refinement_qp_p99_us_max_1000": t(c["refinement_qp"]["p99_us"], 1000.0),
+        "predictor_p99_us_max_10000": t(c["predictor_32_samples"]["p99_us"], 10000.0),
+        "detector_p99_us_max_10000": t(c["detector_score"]["p99_us"], 10000.0),
+        "fast_rtf_without_models_min_10": t(r["fast"]["realtime_factor_without_models"], 10.0, less=False),
+        "memory_flat": {"value": r["memory"]["growth_MB_per_min"], "target": "flat (< 1 MB/min)",
+                        "met": r["memory"]["flat"]},
+    }
+
+
+def append_history(result: dict[str, Any], path: Path) -> dict[str, Any] | None:
+    """Append to the history file; return the previous run on the same machine, if any."""
+    prev = None
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("machine", {}).get("hostname") == result["machine"]["hostname"] and \
+                    rec.get("machine", {}).get("cpu") == result["machine"]["cpu"]:
+                prev = rec
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(result) + "\n")
+    return prev
+
+
+def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
+    """A readable report; with a previous run on this machine, the change beside each target."""
+    lines = [f"exoapp bench  {r['date']}  {r['machine']['cpu']} ({r['machine']['cores']} cores)", ""]
+    lo, bare = r["loop"]["exoapp"], r["loop"]["bare"]
+
+    def us(x: float | None) -> str:
+        return "n/a" if x is None else f"{x * 1e6:8.1f}"
+
+    lines.append(f"control loop, {r['duration_s']:.0f} s realtime ({r['mode']})    p50 us   p99 us  p99.9 us   max us  missed")
+    for name, d in (("exoapp", lo), ("bare loop", bare)):
+        ls = d["late_s"]
+        lines.append(f"  {name:<38}{us(ls['p50'])} {us(ls['p99'])} {us(ls['p99_9'])} {us(ls['max'])} {d['missed']:7d}")
+    lines.append("")
+    lines.append("component                          p50 us   p99 us")
+    for k, v in r["components"].items():
+        if v.get("p50_us") is None:
+            lines.append(f"  {k:<32} {v.get('note', 'n/a')}")
+        else:
+            lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}")
+    lines.append("")
+    lines.append(f"--fast real-time factor (no models): {r['fast']['realtime_factor_without_models']:.1f}x")
+    m = r["memory"]
+    lines.append(f"memory over {m['session_s']:.0f} s: peak {m['peak_rss_MB']:.0f} MB, growth "
+                 f"{m['growth_MB_per_min']:.2f} MB/min" if m["peak_rss_MB"] is not None else "memory: n/a")
+    lines.append("")
+    lines.append("targets")
+    for k, v in r["targets"].items():
+        met = {True: "met", False: "MISSED", None: "not measured"}[v["met"]]
+        val = v["value"]
+        was = ""
+        if prev is not None and prev.get("targets", {}).get(k, {}).get("value") is not None and val is not None:
+            was = f"   (last run {prev['targets'][k]['value']:.3g})"
+        lines.append(f"  {k:<44} {('n/a' if val is None else f'{val:.3g}'):>10}  {met}{was}")
+    return "\n".join(lines) + "\n"

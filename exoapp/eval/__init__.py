@@ -1,0 +1,1 @@
+"""Evaluations that repeat the paper's experiments on any backend (``exoapp eval``)."""
