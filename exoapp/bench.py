@@ -45,8 +45,9 @@ def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
     }
 
 
-def bare_loop(duration_s: float, rate_hz: float = 1000.0, spin_s: float = 200e-6,
-              switch_interval_s: float = 2e-4) -> dict[str, Any]:
+def bare_loop(
+    duration_s: float, rate_hz: float = 1000.0, spin_s: float = 200e-6, switch_interval_s: float = 2e-4
+) -> dict[str, Any]:
     """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else."""
     clock = WallClock(spin_s)
     dt = 1.0 / rate_hz
@@ -145,8 +146,16 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
         rec.qd_d[:] = qd_d
         rec.z[:] = ctrl.z
         rec.u[:] = u
-        for name in ("anomaly_score", "w", "late_s", "overrun", "safety_state", "safety_flags",
-                     "label_anomaly", "tick_s"):
+        for name in (
+            "anomaly_score",
+            "w",
+            "late_s",
+            "overrun",
+            "safety_state",
+            "safety_flags",
+            "label_anomaly",
+            "tick_s",
+        ):
             rec.set(name, 0.0)
         if ring.free() == 0:
             ring.drain()
@@ -183,8 +192,9 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-def session_run(mode: str, duration_s: float, realtime: bool, root: Path,
-                sample_memory: bool = False) -> tuple[dict[str, Any], list[tuple[float, int]]]:
+def session_run(
+    mode: str, duration_s: float, realtime: bool, root: Path, sample_memory: bool = False
+) -> tuple[dict[str, Any], list[tuple[float, int]]]:
     """Run a session; return its summary and (t, RSS of this process + recorder) samples."""
     from exoapp.runtime.session import RunOptions, run_session
     from exoapp.sessions.readers import read_summary
@@ -203,8 +213,9 @@ def session_run(mode: str, duration_s: float, realtime: bool, root: Path,
     if th:
         th.start()
     try:
-        path = run_session(RunOptions(mode=mode, duration_s=duration_s, realtime=realtime,
-                                      sessions_dir=root, seed=0))
+        path = run_session(
+            RunOptions(mode=mode, duration_s=duration_s, realtime=realtime, sessions_dir=root, seed=0)
+        )
     finally:
         done.set()
         if th:
@@ -218,7 +229,7 @@ def tick_histogram(session_dir: Path) -> dict[str, Any]:
     tick_s = signals_numpy(session_dir, ["tick_s"])["tick_s"]
     edges_us = [0, 50, 100, 150, 200, 300, 500, 1000, 2000, 5000, float("inf")]
     counts, _ = np.histogram(tick_s * 1e6, bins=edges_us)
-    return {"edges_us": edges_us[:-1] + ["inf"], "counts": counts.tolist()}
+    return {"edges_us": [*edges_us[:-1], "inf"], "counts": counts.tolist()}
 
 
 def memory_figures(samples: list[tuple[float, int]]) -> dict[str, Any]:
@@ -237,8 +248,12 @@ def memory_figures(samples: list[tuple[float, int]]) -> dict[str, Any]:
     }
 
 
-def run_bench(duration_s: float = 60.0, memory_s: float = 600.0, mode: str = "hold",
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run_bench(
+    duration_s: float = 60.0,
+    memory_s: float = 600.0,
+    mode: str = "hold",
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     say = progress or (lambda msg: None)
     out: dict[str, Any] = {
         "machine": {
@@ -265,11 +280,15 @@ def run_bench(duration_s: float = 60.0, memory_s: float = 600.0, mode: str = "ho
         late_all = signals_numpy(session_dir, ["late_s"])["late_s"]
         late["p99_9"] = float(np.percentile(late_all, 99.9))
         out["loop"] = {
-            "exoapp": {"late_s": late, "missed": loop["missed"], "ticks": summary["ticks"],
-                       "tick_s_histogram": tick_histogram(session_dir),
-                       "models_running": False,
-                       "note": "mirroring mode and both models: not implemented yet (issues 5-7); "
-                               f"measured with mode {mode!r}"},
+            "exoapp": {
+                "late_s": late,
+                "missed": loop["missed"],
+                "ticks": summary["ticks"],
+                "tick_s_histogram": tick_histogram(session_dir),
+                "models_running": False,
+                "note": "mirroring mode and both models: not implemented yet (issues 5-7); "
+                f"measured with mode {mode!r}",
+            },
             "bare": bare,
             "late_p99_ratio": (late["p99"] / bare["late_s"]["p99"]) if bare["late_s"]["p99"] > 0 else None,
             "missed_beyond_bare": loop["missed"] - bare["missed"],
@@ -278,9 +297,11 @@ def run_bench(duration_s: float = 60.0, memory_s: float = 600.0, mode: str = "ho
         out["components"] = component_costs()
         say("--fast real-time factor")
         fast, _ = session_run(mode, 20.0, False, root / "fast")
-        out["fast"] = {"realtime_factor_without_models": fast["realtime_factor"],
-                       "realtime_factor_with_models": None,
-                       "note_with_models": NOT_YET.format(n="6, 7")}
+        out["fast"] = {
+            "realtime_factor_without_models": fast["realtime_factor"],
+            "realtime_factor_with_models": None,
+            "note_with_models": NOT_YET.format(n="6, 7"),
+        }
         out["can"] = {"bus_load": None, "round_trip_s": None, "note": NOT_YET.format(n=9)}
         say(f"memory over a {memory_s:.0f} s session (--fast)")
         _, samples = session_run(mode, memory_s, False, root / "mem", sample_memory=True)
@@ -318,8 +339,11 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
         "predictor_p99_us_max_10000": t(c["predictor_32_samples"]["p99_us"], 10000.0),
         "detector_p99_us_max_10000": t(c["detector_score"]["p99_us"], 10000.0),
         "fast_rtf_without_models_min_10": t(r["fast"]["realtime_factor_without_models"], 10.0, less=False),
-        "memory_flat": {"value": r["memory"]["growth_MB_per_min"], "target": "flat (< 1 MB/min)",
-                        "met": r["memory"]["flat"]},
+        "memory_flat": {
+            "value": r["memory"]["growth_MB_per_min"],
+            "target": "flat (< 1 MB/min)",
+            "met": r["memory"]["flat"],
+        },
     }
 
 
@@ -332,8 +356,10 @@ def append_history(result: dict[str, Any], path: Path) -> dict[str, Any] | None:
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            if rec.get("machine", {}).get("hostname") == result["machine"]["hostname"] and \
-                    rec.get("machine", {}).get("cpu") == result["machine"]["cpu"]:
+            if (
+                rec.get("machine", {}).get("hostname") == result["machine"]["hostname"]
+                and rec.get("machine", {}).get("cpu") == result["machine"]["cpu"]
+            ):
                 prev = rec
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a", encoding="utf-8") as f:
@@ -349,10 +375,13 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     def us(x: float | None) -> str:
         return "n/a" if x is None else f"{x * 1e6:8.1f}"
 
-    lines.append(f"control loop, {r['duration_s']:.0f} s realtime ({r['mode']})    p50 us   p99 us  p99.9 us   max us  missed")
+    head = f"control loop, {r['duration_s']:.0f} s realtime ({r['mode']})"
+    lines.append(f"{head:<40}    p50 us   p99 us  p99.9 us   max us  missed")
     for name, d in (("exoapp", lo), ("bare loop", bare)):
         ls = d["late_s"]
-        lines.append(f"  {name:<38}{us(ls['p50'])} {us(ls['p99'])} {us(ls['p99_9'])} {us(ls['max'])} {d['missed']:7d}")
+        lines.append(
+            f"  {name:<38}{us(ls['p50'])} {us(ls['p99'])} {us(ls['p99_9'])} {us(ls['max'])} {d['missed']:7d}"
+        )
     lines.append("")
     lines.append("component                          p50 us   p99 us")
     for k, v in r["components"].items():
@@ -363,15 +392,23 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     lines.append("")
     lines.append(f"--fast real-time factor (no models): {r['fast']['realtime_factor_without_models']:.1f}x")
     m = r["memory"]
-    lines.append(f"memory over {m['session_s']:.0f} s: peak {m['peak_rss_MB']:.0f} MB, growth "
-                 f"{m['growth_MB_per_min']:.2f} MB/min" if m["peak_rss_MB"] is not None else "memory: n/a")
+    lines.append(
+        f"memory over {m['session_s']:.0f} s: peak {m['peak_rss_MB']:.0f} MB, growth "
+        f"{m['growth_MB_per_min']:.2f} MB/min"
+        if m["peak_rss_MB"] is not None
+        else "memory: n/a"
+    )
     lines.append("")
     lines.append("targets")
     for k, v in r["targets"].items():
         met = {True: "met", False: "MISSED", None: "not measured"}[v["met"]]
         val = v["value"]
         was = ""
-        if prev is not None and prev.get("targets", {}).get(k, {}).get("value") is not None and val is not None:
+        if (
+            prev is not None
+            and prev.get("targets", {}).get(k, {}).get("value") is not None
+            and val is not None
+        ):
             was = f"   (last run {prev['targets'][k]['value']:.3g})"
         lines.append(f"  {k:<44} {('n/a' if val is None else f'{val:.3g}'):>10}  {met}{was}")
     return "\n".join(lines) + "\n"

@@ -148,7 +148,9 @@ def bench(
     duration: Annotated[float, typer.Option(help="seconds of realtime control loop (and bare loop)")] = 60.0,
     memory_duration: Annotated[float, typer.Option(help="seconds of the --fast memory session")] = 600.0,
     mode: Annotated[str, typer.Option(help="mode to run in the control-loop measurement")] = "hold",
-    history: Annotated[Path, typer.Option(help="history file (JSON lines)")] = Path("sessions/bench-history.jsonl"),
+    history: Annotated[Path, typer.Option(help="history file (JSON lines)")] = Path(
+        "sessions/bench-history.jsonl"
+    ),
 ) -> None:
     """Measure real-time performance against the bare machine (docs/performance.md)."""
     from exoapp.bench import append_history, run_bench, table

@@ -162,6 +162,9 @@ class ControllerConfig:
         "velocity driving the friction compensation Y(·)ζ̂: desired (q̇_d), reference (q̇_r) or "
         "measured (q̇); see docs/control.md",
     )
+    tau_e_rate_cutoff_hz: float = param(
+        10.0, "Hz", "low-pass cutoff of the τ̇_e estimate in q̈_r (0: leave the term out)", lo=0, hi=200
+    )
     friction_v_eps_rad_s: float = param(
         0.02, "rad/s", "tanh width replacing sgn(·) in the friction compensation", lo=1e-4, hi=0.5
     )
@@ -408,8 +411,10 @@ def reference_markdown() -> str:
             if lo is not None or hi is not None:
                 left = "(" if f.metadata.get("lo_open") else "["
                 rng = f"{left}{'' if lo is None else lo}, {'' if hi is None else hi}]"
-            out.append(f"| `{key}` | `{shown!r}` | {f.metadata.get('unit', '')} | {rng} | "
-                       f"{f.metadata.get('doc', '')} |")
+            out.append(
+                f"| `{key}` | `{shown!r}` | {f.metadata.get('unit', '')} | {rng} | "
+                f"{f.metadata.get('doc', '')} |"
+            )
         return out
 
     lines = [

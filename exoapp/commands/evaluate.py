@@ -65,3 +65,35 @@ def tracking(
     typer.echo(f"friction: {result.friction_file}")
     for s in result.sessions:
         typer.echo(f"session: {s}")
+
+
+@eval_app.command("backdrivability")
+def backdrivability_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    seed: Annotated[int, typer.Option(help="random seed, same for both runs")] = 0,
+    duration: Annotated[float, typer.Option(help="seconds per run")] = 60.0,
+    friction: Annotated[
+        Path | None,
+        typer.Option(help="friction TOML from `exoapp calibrate friction` (default: calibrate first)"),
+    ] = None,
+    sessions: Annotated[Path, typer.Option(help="folder for the sessions")] = Path("sessions"),
+    gamma0: Annotated[float, typer.Option(help="virtual-mass factor gamma0 of eq. (48)")] = 0.5,
+) -> None:
+    """Table 2's backdrivability: a healthy subject moving at 10 °/s in transparent mode, against
+    the same motion with the motors off; the interaction torque the person needs, RMS per joint."""
+    from exoapp.eval.backdrivability import backdrivability
+
+    try:
+        r = backdrivability(seed, duration, friction, sessions, gamma0=gamma0)
+    except ExoappError as e:
+        fail(e)
+        return
+    if as_json:
+        typer.echo(json.dumps(r, indent=2))
+        return
+    typer.echo(f"interaction torque RMS (N·m) at {r['speed_deg_s']} °/s, limit {r['limit_Nm']} (Table 2)")
+    typer.echo("                 " + "".join(f"    j{i}" for i in range(1, 6)))
+    for name in ("transparent", "motors_off"):
+        typer.echo(f"  {name:<14}" + "".join(f"{x:6.3f}" for x in r[name]["tau_e_rms_Nm"]))
+    typer.echo("  passes        " + "".join(f"{'yes' if p else 'NO':>6}" for p in r["passes"]))
+    typer.echo(f"friction: {r['friction']['file']}")

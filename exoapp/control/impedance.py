@@ -13,8 +13,10 @@ sign, so compensation adds +S₂ᵀY(q̇)ζ̂.
 
 Choices the paper leaves open (docs/control.md):
 * (45) reads (M + B̄)q̇_r; the Slotine-Li form it follows, and the closed loop of the Appendix,
-  need q̈_r = q̈_d − C_d⁻¹K_d(q̇ − q̇_d) (+ the τ̇_e/w term, dropped: τ_e is measured, noisy, and
-  differentiating it would inject its noise at full gain).
+  need q̈_r = q̈_d − C_d⁻¹K_d(q̇ − q̇_d) + C_d⁻¹τ̇_e/w(s). τ_e is measured and noisy, so τ̇_e is the
+  derivative of τ_e low-passed at ``tau_e_rate_cutoff_hz`` (10 Hz): without the term z does not
+  converge when the person pushes (tests/test_impedance_closed_loop.py, C_d × 0.5), and unfiltered it
+  would inject the sensor noise at full gain. ẇ is neglected: w(s) changes at the detector's rate.
 * sgn(z) is replaced by tanh(z/φ) (boundary layer φ = ``z_boundary``) to avoid chattering.
 * Friction compensation (39) is evaluated at the *desired* velocity, Y(q̇_d)ζ̂, by default
   (``controller.friction_velocity``: ``desired`` | ``reference`` (q̇_r) | ``measured`` (q̇)). As a
@@ -112,7 +114,13 @@ class ImpedanceController:
     """u = u_f + u_s for the five active joints. ``step`` writes into preallocated buffers."""
 
     def __init__(
-        self, cfg: ControllerConfig, dyn: Dynamics, sea: SeaConfig, friction: FrictionModel | None = None
+        self,
+        cfg: ControllerConfig,
+        dyn: Dynamics,
+        sea: SeaConfig,
+        friction: FrictionModel | None = None,
+        *,
+        dt_s: float = 1e-3,
     ) -> None:
         self.cfg = cfg
         self.dyn = dyn
@@ -140,6 +148,12 @@ class ImpedanceController:
         self.u_f = np.zeros(3)
         self.tau_f_hat = np.zeros(3)
         self.w = weighting(0.0, cfg)
+        self._dt = dt_s
+        fc = cfg.tau_e_rate_cutoff_hz
+        self._rate_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * dt_s) if fc > 0 else 0.0
+        self._tau_lp = np.zeros(5)
+        self._dtau = np.zeros(5)
+        self._lp_ready = False
 
     def step(
         self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec, s: float = 0.0
@@ -154,6 +168,17 @@ class ImpedanceController:
         qd_r += tau_e / (w * self.C_d)  # (44)
         np.subtract(qd, qd_r, out=self.z)  # (43)
         np.subtract(qdd_d, self.KdCd * ed, out=self.qdd_r)
+        if self._rate_alpha > 0.0:  # + C_d⁻¹ τ̇_e / w, τ̇_e from the low-passed τ_e
+            lp = self._tau_lp
+            if not self._lp_ready:
+                lp[:] = tau_e
+                self._lp_ready = True
+            np.subtract(tau_e, lp, out=self._dtau)
+            self._dtau *= self._rate_alpha  # the low-pass step, i.e. Δτ_lp this tick
+            lp += self._dtau
+            self._dtau *= 1.0 / (self._dt * w)
+            self._dtau /= self.C_d
+            self.qdd_r += self._dtau
         M = self.dyn.mass_matrix(q)
         C = self.dyn.coriolis_matrix(q, qd)
         g = self.dyn.gravity(q)

@@ -181,8 +181,7 @@ class ControlLoop:
                 if self.safety.state == State.ESTOPPED and not self._estop_sent:
                     self.backend.estop()  # drives off at the backend too, latched
                     self._estop_sent = True
-                self.backend.write(cmd)
-                # ---- record
+                # ---- record what this tick saw, before write() refreshes the sensors in place
                 rec.set("t", wake - t0 if realtime else t)
                 rec.set("tick", k)
                 rec.q[:] = s.q
@@ -193,6 +192,8 @@ class ControlLoop:
                 rec.tau_j[:] = s.tau_j
                 rec.tau_e[:] = s.tau_e
                 rec.q_h[:] = s.q_h
+                rec.set("label_anomaly", 1.0 if self._truth and self._truth["label_anomaly"] else 0.0)
+                self.backend.write(cmd)
                 rec.q_r[:] = ref.q_r
                 rec.q_d[:] = ref.q_d
                 rec.qd_d[:] = ref.qd_d
@@ -205,7 +206,6 @@ class ControlLoop:
                 rec.set("overrun", 1.0 if overrun else 0.0)
                 rec.set("safety_state", int(self.safety.state))
                 rec.set("safety_flags", self.safety.flag_bits)
-                rec.set("label_anomaly", 1.0 if self._truth and self._truth["label_anomaly"] else 0.0)
                 if overrun:
                     self.stats.missed += 1
                 self.stats.late_max_s = max(self.stats.late_max_s, late)

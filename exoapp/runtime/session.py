@@ -143,7 +143,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
     dt = 1.0 / cfg.loop.rate_hz
     dyn = Dynamics.for_segments(cfg.robot.upper_arm_m, cfg.robot.forearm_m, cfg.robot.joint0_rad)
     friction = load_friction(cfg)
-    controller = ImpedanceController(cfg.controller, dyn, cfg.sea, friction)
+    controller = ImpedanceController(cfg.controller, dyn, cfg.sea, friction, dt_s=dt)
     q0 = scenario.start_pose()
     limits = SafetyLimits.from_config(cfg)
     meta = {
