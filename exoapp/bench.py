@@ -46,15 +46,27 @@ def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
 
 
 def bare_loop(
-    duration_s: float, rate_hz: float = 1000.0, spin_s: float = 200e-6, switch_interval_s: float = 2e-4
+    duration_s: float,
+    rate_hz: float = 1000.0,
+    spin_s: float = 200e-6,
+    switch_interval_s: float = 2e-4,
+    rt_priority: int = 0,
 ) -> dict[str, Any]:
-    """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else."""
+    """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else, at the
+    same SCHED_FIFO priority as the control thread."""
     clock = WallClock(spin_s)
     dt = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
     late = np.zeros(n)
+    got_priority = {"ok": rt_priority == 0}
 
     def run() -> None:
+        if rt_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+                got_priority["ok"] = True
+            except (PermissionError, OSError):
+                pass
         t0 = clock.now()
         for k in range(n):
             d = t0 + k * dt
@@ -74,7 +86,12 @@ def bare_loop(
         gc.unfreeze()
         gc.enable()
         sys.setswitchinterval(old)
-    return {"ticks": n, "late_s": _pct(late), "missed": int(np.sum(late > 0.5 * dt))}
+    return {
+        "ticks": n,
+        "late_s": _pct(late),
+        "missed": int(np.sum(late > 0.5 * dt)),
+        "rt_priority": rt_priority if got_priority["ok"] else 0,
+    }
 
 
 def _timeit(fn: Callable[[], object], n: int) -> dict[str, float]:
@@ -269,7 +286,10 @@ def run_bench(
     with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
         root = Path(d)
         say(f"bare loop, {duration_s:.0f} s")
-        bare = bare_loop(duration_s)
+        from exoapp.config import AppConfig
+
+        lc = AppConfig().loop
+        bare = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority)
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
         summary, _ = session_run(mode, duration_s, True, root / "rt")
         session_dir = next((root / "rt").iterdir())

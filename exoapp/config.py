@@ -50,6 +50,14 @@ def param(
 class LoopConfig:
     rate_hz: float = param(1000.0, "Hz", "control-task rate (the paper runs at 1 kHz)", lo=50, hi=4000)
     spin_s: float = param(200e-6, "s", "sleep until this long before a deadline, then spin", lo=0, hi=2e-3)
+    rt_priority: int = param(
+        20,
+        "-",
+        "SCHED_FIFO priority of the control thread in --realtime (0: normal scheduling; "
+        "refused without CAP_SYS_NICE, then logged)",
+        lo=0,
+        hi=98,
+    )
     switch_interval_s: float = param(
         2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)", lo=1e-5, hi=5e-3
     )

@@ -81,7 +81,7 @@ class FaultyBackend:
                     o.age_theta_s[j - 2] = t - first.t_s
             elif f.kind == "nan":
                 o.q[j] = np.nan
-            elif f.kind == "jump" or f.kind == "q_offset":
+            elif f.kind in {"jump", "q_offset"}:
                 o.q[j] += f.value
             elif f.kind == "tau_e_offset":
                 o.tau_e[j] += f.value

@@ -18,6 +18,7 @@ keeps ticking until the safety layer reports done, and disables the drives.
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -91,6 +92,7 @@ class ControlLoop:
         self.t = 0.0
         self._truth = backend.truth()
         self._estop_sent = False
+        self.rt_priority = 0  # SCHED_FIFO priority of the control thread in realtime (0: normal)
         self._threads: list[threading.Thread] = []
 
     # ---------------------------------------------------------------- workers
@@ -129,10 +131,24 @@ class ControlLoop:
 
         self.safety.request_stop(f"worker {w.name} failed: {msg}", Flag.MODE_FAULT)
 
+    def _set_priority(self, prio: int) -> None:
+        """SCHED_FIFO for this thread only (Linux applies sched_setscheduler(0) to the caller)."""
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            self.events("loop.priority", f"control thread at SCHED_FIFO priority {prio}")
+        except (PermissionError, OSError, AttributeError) as e:
+            self.events(
+                "loop.priority_unavailable",
+                f"SCHED_FIFO {prio} refused ({e}); running at normal priority",
+                hint="give the process CAP_SYS_NICE or an rtprio limit (docs/runtime.md)",
+            )
+
     # ---------------------------------------------------------------- the loop
     def run(self, duration_s: float, *, backpressure: bool = False) -> LoopStats:
         """Tick until the session's end (``duration_s`` ticks' worth) or a completed safe stop."""
         clock, dt, rec, ref = self.clock, self.dt, self.rec, self.ref
+        if clock.realtime and self.rt_priority > 0:
+            self._set_priority(self.rt_priority)
         n_total = round(duration_s / dt)
         n_stop = max(0, n_total - round(self.stop_time_s / dt))
         realtime = clock.realtime

@@ -198,6 +198,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 stop_time_s=limits.ramp_s + limits.release_s + 0.05,
             )
             holder["loop"] = loop
+            loop.rt_priority = cfg.loop.rt_priority
             backend.enable()
             ctx = ModeContext(
                 cfg=cfg,
