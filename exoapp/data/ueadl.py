@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -315,8 +316,12 @@ def load_npz(path: Path | str, *, clip: bool = False) -> Trial:
             q = np.array(z["q"], dtype=np.float64)
     except FileNotFoundError:
         raise DataError(f"{path}: not found", hint="check the path") from None
-    except (OSError, ValueError) as e:
-        raise DataError(f"{path}: cannot read as .npz: {e}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, AttributeError, TypeError, KeyError) as e:
+        # np.load raises all of these on damaged or foreign files (a bare .npy has no .files).
+        raise DataError(
+            f"{path}: cannot read as .npz: {type(e).__name__}: {e}",
+            hint="expected an .npz with arrays t (s, N) and q (rad, N x 5)",
+        ) from None
     _check_tq(t, q, str(path))
     outside = outside_table3(q)
     if clip:

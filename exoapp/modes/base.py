@@ -79,6 +79,16 @@ class Mode(ABC):
     name: ClassVar[str] = ""
     summary: ClassVar[str] = ""
 
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        """Reject bad ``--option`` values before anything is written (raise a ConfigError naming
+        the key). The default accepts none: a mode without options rejects any it is given."""
+        if options:
+            from exoapp.errors import ConfigError
+
+            key = next(iter(options))
+            raise ConfigError(f"option {key}", f"mode {cls.name!r} takes no options")
+
     @abstractmethod
     def enter(self, ctx: ModeContext) -> None:
         """Prepare; called once before the first tick, with the robot enabled and at rest."""

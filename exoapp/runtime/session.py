@@ -136,6 +136,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
     cfg = scenario.apply_to(cfg)
     mode_cls = load_mode(opts.mode) if isinstance(opts.mode, str) else opts.mode
     mode_name = opts.mode if isinstance(opts.mode, str) else (mode_cls.name or mode_cls.__name__.lower())
+    mode_cls.check_options(opts.mode_options)  # before anything is written
     mode = mode_cls()
     duration_s = scenario.duration_s if opts.duration_s is None else opts.duration_s
     if not (duration_s > 0 and math.isfinite(duration_s)):

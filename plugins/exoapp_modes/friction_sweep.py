@@ -30,6 +30,13 @@ class FrictionSweepMode(Mode):
     name = "friction-sweep"
     summary = "constant-velocity sweeps of joints 3-5 with no patient (friction identification)"
 
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        try:
+            SweepSettings.from_options(options)
+        except ExoappError as e:
+            raise ModeError(e.message, hint=e.hint) from None
+
     def enter(self, ctx: ModeContext) -> None:
         try:
             self.settings = SweepSettings.from_options(ctx.options)

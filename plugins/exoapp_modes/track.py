@@ -63,13 +63,19 @@ class TrackMode(Mode):
     name = "track"
     summary = "follow a predefined sinusoid on all five joints (trajectory-tracking experiment)"
 
-    def enter(self, ctx: ModeContext) -> None:
-        o = dict(ctx.options)
-        unknown = sorted(set(o) - set(OPTIONS))
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        """Unknown keys are rejected up front; values that depend on the start pose (the range a
+        sinusoid would cover) are checked in ``enter``."""
+        unknown = sorted(set(options) - set(OPTIONS))
         if unknown:
             raise ModeError(
                 f"track: unknown option(s) {', '.join(unknown)}", hint=f"known: {', '.join(OPTIONS)}"
             )
+
+    def enter(self, ctx: ModeContext) -> None:
+        o = dict(ctx.options)
+        self.check_options(o)
         if "centre" in o and "centre_deg" in o:
             raise ModeError("track: give centre_deg or centre, not both")
         self.q0 = np.array(ctx.sensors.q, dtype=float)

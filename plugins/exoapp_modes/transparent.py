@@ -94,6 +94,10 @@ class TransparentMode(Mode):
     name = "transparent"
     summary = "follow the person with minimal resistance (transparent law, eqs. 47-48)"
 
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        TransparentOptions.parse(options)
+
     def enter(self, ctx: ModeContext) -> None:
         opts = TransparentOptions.parse(ctx.options)
         self.options = opts
