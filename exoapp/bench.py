@@ -249,19 +249,35 @@ def tick_histogram(session_dir: Path) -> dict[str, Any]:
     return {"edges_us": [*edges_us[:-1], "inf"], "counts": counts.tolist()}
 
 
-def memory_figures(samples: list[tuple[float, int]]) -> dict[str, Any]:
+def memory_figures(samples: list[tuple[float, int]], session_s: float | None = None) -> dict[str, Any]:
+    """Peak RSS and its growth over the second half of the samples (t wall s, RSS bytes).
+
+    Growth is a least-squares slope per wall-clock minute and, given the session's length
+    ``session_s`` (control time), per session minute too: a ``--fast`` session runs several times
+    faster than real time, so what grows per chunk written shows up per wall minute, what grows
+    per tick per session minute. ``flat`` needs both below 1 MB/min.
+    """
     if len(samples) < 4:
-        return {"peak_rss_MB": None, "growth_MB_per_min": None, "flat": None}
+        return {
+            "peak_rss_MB": None,
+            "growth_MB_per_min": None,
+            "growth_MB_per_session_min": None,
+            "flat": None,
+        }
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1] for s in samples]) / 2**20
     half = t >= t[-1] / 2  # after warm-up: ring buffers full, caches filled
     slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if half.sum() >= 3 else None
+    # Control time runs session_s / wall_s times faster than the samples' clock.
+    speed = session_s / float(t[-1]) if session_s and t[-1] > 0 else None
+    per_session = slope / speed if slope is not None and speed else None
     return {
         "peak_rss_MB": float(rss.max()),
         "rss_start_MB": float(rss[0]),
         "rss_end_MB": float(rss[-1]),
         "growth_MB_per_min": slope,
-        "flat": slope is not None and abs(slope) < 1.0,
+        "growth_MB_per_session_min": per_session,
+        "flat": slope is not None and abs(slope) < 1.0 and (per_session is None or abs(per_session) < 1.0),
     }
 
 
@@ -325,7 +341,7 @@ def run_bench(
         out["can"] = {"bus_load": None, "round_trip_s": None, "note": NOT_YET.format(n=9)}
         say(f"memory over a {memory_s:.0f} s session (--fast)")
         _, samples = session_run(mode, memory_s, False, root / "mem", sample_memory=True)
-        out["memory"] = {"session_s": memory_s, **memory_figures(samples)}
+        out["memory"] = {"session_s": memory_s, **memory_figures(samples, memory_s)}
     out["targets"] = targets(out)
     return out
 

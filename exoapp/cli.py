@@ -19,6 +19,23 @@ app = typer.Typer(
 )
 
 
+def _report_incomplete(root: Path) -> None:
+    """After a crash, say what the last runs left behind (their files are kept as they are)."""
+    from exoapp.sessions.readers import list_sessions
+
+    if not root.is_dir():
+        return
+    for info in list_sessions(root):
+        if info.status != "complete":
+            what = f"{info.ticks} ticks" if info.ticks else "no ticks"
+            typer.secho(
+                f"note: session {info.name} is {info.status} ({what}; {info.problem or 'no summary'});"
+                " its files are kept",
+                fg=typer.colors.YELLOW,
+                err=True,
+            )
+
+
 def _fail(e: ExoappError) -> None:
     typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
@@ -67,6 +84,7 @@ def run(
 
     from exoapp.runtime.session import RunOptions, run_session
 
+    _report_incomplete(sessions)
     try:
         opts = RunOptions(
             mode=mode,

@@ -163,12 +163,13 @@ def test_summary_matches_numpy(recorded: tuple[Path, np.ndarray, dict]) -> None:
     np.testing.assert_allclose(s["rom_violation_max_deg"], rom, rtol=1e-9)
     late = rows[:, SLICES["late_s"].start].astype(np.float32)
     loop = s["loop"]
-    # Percentiles are exact over all ticks (float32 storage, 7 significant digits).
-    assert loop["late_p50_s"] == pytest.approx(np.percentile(late, 50), rel=1e-6)
-    assert loop["late_p99_s"] == pytest.approx(np.percentile(late, 99), rel=1e-6)
+    # Percentiles come from log-spaced histograms: within a bin's 0.6 % (1 % allowed for the rank
+    # interpolation np.percentile does); the maximum is exact.
+    assert loop["late_p50_s"] == pytest.approx(np.percentile(late, 50), rel=1e-2)
+    assert loop["late_p99_s"] == pytest.approx(np.percentile(late, 99), rel=1e-2)
     assert loop["late_max_s"] == pytest.approx(late.max(), rel=1e-6)
     assert loop["tick_p99_s"] == pytest.approx(
-        np.percentile(rows[:, SLICES["tick_s"].start].astype(np.float32), 99), rel=1e-6
+        np.percentile(rows[:, SLICES["tick_s"].start].astype(np.float32), 99), rel=1e-2
     )
     assert loop["missed"] == int(rows[:, SLICES["overrun"].start].sum())
     assert s["anomaly_score_mean"] == pytest.approx(rows[:, SLICES["anomaly_score"].start].mean())
@@ -225,7 +226,8 @@ def test_rrd_holds_model_joints_and_values(recorded: tuple[Path, np.ndarray, dic
     assert meta[b"rerun:archetype"] == b"rerun.archetypes.Scalars"
     reader = RrdReader(path / "recording.rrd")
     assert reader.blueprints(), "default blueprint missing"
-    reader.store()  # a closed file has its footer (chunk manifest): random access works
+    # No footer (RRD_WRITE_FOOTER): the file streams whole; `rerun rrd optimize` can add one.
+    assert len(reader.stream().collect()) > 0
 
 
 def test_joint_animation_matches_rerun_urdf(recorded: tuple[Path, np.ndarray, dict]) -> None:

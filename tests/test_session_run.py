@@ -169,9 +169,15 @@ def test_sigkill_partway_leaves_readable_files(tmp_path: Path) -> None:
     assert len(q[0]) > 0
     # The recording is at most one flush behind the Parquet rows (both within the last second).
     assert q[0].max() >= table["t"].to_numpy().max() - 1.0
-    # The session is listed as incomplete, not as a crash.
+    # The session is listed as incomplete, not as a crash, and the next start says what it found.
     info = readers.session_info(session)
     assert info.status != "complete"
+    nxt = subprocess.run(
+        [sys.executable, "-m", "exoapp.cli", "run", "--duration", "0.5", "--fast", "--quiet",
+         "--sessions", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert nxt.returncode == 0, nxt.stderr
+    assert f"session {session.name} is {info.status}" in nxt.stderr and "kept" in nxt.stderr
+    assert readers.read_signals(session).num_rows == len(ticks)  # untouched
 
 
 def test_sigint_stops_safely_and_completes_files(tmp_path: Path) -> None:

@@ -154,41 +154,73 @@ class ImpedanceController:
         self._tau_lp = np.zeros(5)
         self._dtau = np.zeros(5)
         self._lp_ready = False
+        # Scratch for step(): every operation writes into these (an allocation per numpy call on
+        # a 5-vector costs about as much as the arithmetic).
+        self._e = np.zeros(5)
+        self._t5 = np.zeros(5)
+        self._MB = np.zeros((5, 5))
+        self._t3 = np.zeros(3)
+        self._neg_K_v = -self.K_v
+        self._u_s_sea = self.u_s[2:]  # views, made once
+        self._u_sea = self.u[2:]
 
     def step(
         self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec, s: float = 0.0
     ) -> Vec:
-        """One control update; returns u (N·m), joint torque for 1-2 and motor torque for 3-5."""
+        """One control update; returns u (N·m), joint torque for 1-2 and motor torque for 3-5.
+
+        The same arithmetic, in the same order, as the equations above, written into preallocated
+        buffers (``out=``) for the 1 kHz path.
+        """
         cfg = self.cfg
         w = self.w = weighting(s, cfg)
-        e = q - q_d
-        ed = qd - qd_d
-        qd_r = self.qd_r
-        np.subtract(qd_d, self.KdCd * e, out=qd_r)
-        qd_r += tau_e / (w * self.C_d)  # (44)
-        np.subtract(qd, qd_r, out=self.z)  # (43)
-        np.subtract(qdd_d, self.KdCd * ed, out=self.qdd_r)
+        e, t5 = self._e, self._t5
+        qd_r, qdd_r, z, u_s = self.qd_r, self.qdd_r, self.z, self.u_s
+        np.subtract(q, q_d, out=e)
+        np.multiply(self.KdCd, e, out=t5)
+        np.subtract(qd_d, t5, out=qd_r)
+        np.multiply(self.C_d, w, out=t5)
+        np.divide(tau_e, t5, out=t5)
+        qd_r += t5  # (44)
+        np.subtract(qd, qd_r, out=z)  # (43)
+        np.subtract(qd, qd_d, out=e)  # ė
+        np.multiply(self.KdCd, e, out=t5)
+        np.subtract(qdd_d, t5, out=qdd_r)
         if self._rate_alpha > 0.0:  # + C_d⁻¹ τ̇_e / w, τ̇_e from the low-passed τ_e
-            lp = self._tau_lp
+            lp, dtau = self._tau_lp, self._dtau
             if not self._lp_ready:
                 lp[:] = tau_e
                 self._lp_ready = True
-            np.subtract(tau_e, lp, out=self._dtau)
-            self._dtau *= self._rate_alpha  # the low-pass step, i.e. Δτ_lp this tick
-            lp += self._dtau
-            self._dtau *= 1.0 / (self._dt * w)
-            self._dtau /= self.C_d
-            self.qdd_r += self._dtau
-        M = self.dyn.mass_matrix(q)
-        C = self.dyn.coriolis_matrix(q, qd)
-        g = self.dyn.gravity(q)
-        u_s = self.u_s
-        u_s[:] = (M + self.Bbar) @ self.qdd_r + C @ qd_r + g - tau_e - self.K_z * self.z
-        u_s -= cfg.k_g * np.tanh(self.z / cfg.z_boundary)
+            np.subtract(tau_e, lp, out=dtau)
+            dtau *= self._rate_alpha  # the low-pass step, i.e. Δτ_lp this tick
+            lp += dtau
+            dtau *= 1.0 / (self._dt * w)
+            dtau /= self.C_d
+            qdd_r += dtau
+        dyn = self.dyn
+        M = dyn.mass_matrix(q)
+        C = dyn.coriolis_matrix(q, qd)
+        g = dyn.gravity(q)
+        MB = self._MB
+        np.add(M, self.Bbar, out=MB)
+        np.matmul(MB, qdd_r, out=u_s)
+        np.matmul(C, qd_r, out=t5)
+        u_s += t5
+        u_s += g
+        u_s -= tau_e
+        np.multiply(self.K_z, z, out=t5)
+        u_s -= t5
+        np.divide(z, cfg.z_boundary, out=t5)
+        np.tanh(t5, out=t5)
+        t5 *= cfg.k_g
+        u_s -= t5
         if self.friction is not None:
             v = (qd_d, qd_r, qd)[self._friction_v]  # ``controller.friction_velocity``
-            u_s[2:] += self.friction.torque(v[2:], self.tau_f_hat)  # (39) in (45)
-        np.multiply(-self.K_v, thetad - qd[2:], out=self.u_f)  # (4)
-        self.u[:] = u_s
-        self.u[2:] += self.u_f
+            self._u_s_sea += self.friction.torque(v[2:], self.tau_f_hat)  # (39) in (45)
+        t3 = self._t3
+        np.subtract(thetad, qd[2:], out=t3)
+        np.multiply(self._neg_K_v, t3, out=self.u_f)  # (4)
+        u = self.u
+        u[:] = u_s
+        self._u_sea += self.u_f
         return self.u

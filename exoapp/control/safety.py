@@ -25,6 +25,7 @@ import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from operator import sub as _sub
 
 import numpy as np
 from numpy.typing import NDArray
@@ -141,6 +142,20 @@ class Safety:
         self._have_prev = False
         self._soft_lo = limits.q_min + limits.soft_margin
         self._soft_hi = limits.q_max - limits.soft_margin
+        # The per-joint limits as Python floats: the checks run on float lists (map over 5 values
+        # costs less than a numpy call each), with the same arithmetic as the numpy form.
+        self._qd_max_l = np.asarray(limits.qd_max, dtype=float).tolist()
+        self._tau_e_max_l = np.asarray(limits.tau_e_max, dtype=float).tolist()
+        self._soft_lo_l = self._soft_lo.tolist()
+        self._soft_hi_l = self._soft_hi.tolist()
+        self._q_prev_l: list[float] = [0.0] * 5
+        self._tmp = np.zeros(5)  # scratch for the checks
+        self._tmp2 = np.zeros(5)
+        # margin_rad's constants per pair, so the tick computes it on plain floats (same operations)
+        self._pairs = [
+            (pl, pl.i, pl.j, pl.a, pl.b, math.radians(pl.c_deg), math.hypot(pl.a, pl.b))
+            for pl in limits.pairs
+        ]
         self.cmd = Command()
 
     # -------------------------------------------------------------- requests
@@ -196,21 +211,23 @@ class Safety:
         lim = self.lim
         cmd = self.cmd
         state = self.state
-        if state == State.ESTOPPED:
+        if state is _ESTOPPED:
             cmd.u[:] = 0.0
             cmd.mode = DriveMode.OFF
-            self._flags = int(Flag.ESTOP)
+            self._flags = F_ESTOP
             return cmd
         flags = 0
         q, qd, tau_e = s.q, s.qd, s.tau_e
-        # A NaN or inf anywhere makes the sum non-finite: one reduction per array.
+        tmp = self._tmp
+        # A NaN or inf anywhere makes the sum non-finite: one reduction per array (np.add.reduce
+        # is what ndarray.sum calls, without its Python wrapper).
         finite = math.isfinite(
-            float(q.sum()) + float(qd.sum()) + float(tau_e.sum()) + float(s.thetad.sum()) + float(u.sum())
+            float(_sum(q)) + float(_sum(qd)) + float(_sum(tau_e)) + float(_sum(s.thetad)) + float(_sum(u))
         )
         if not finite:
             flags |= F_NONFINITE
             self.request_stop("non-finite sensor value or command", Flag.NONFINITE)
-        stale = max(float(s.age_q_s.max()), float(s.age_theta_s.max()), float(s.age_tau_e_s.max()))
+        stale = max(float(_max(s.age_q_s)), float(_max(s.age_theta_s)), float(_max(s.age_tau_e_s)))
         if stale > lim.stale_s:
             flags |= F_STALE
             self.request_stop(
@@ -224,7 +241,9 @@ class Safety:
             return self.apply(t, s, u)
         wall = self._wall
         if finite:
-            if self._have_prev and float(np.abs(q - self._q_prev).max()) > lim.jump:
+            q_i = q.tolist()
+            # max |q - q_prev| > jump
+            if self._have_prev and max(map(abs, map(_sub, q_i, self._q_prev_l))) > lim.jump:
                 j = int(np.argmax(np.abs(q - self._q_prev)))
                 flags |= F_IMPLAUSIBLE
                 self.request_stop(
@@ -233,15 +252,16 @@ class Safety:
                     Flag.IMPLAUSIBLE,
                 )
             self._q_prev[:] = q
+            self._q_prev_l = q_i
             self._have_prev = True
-        if finite:
-            if float((np.abs(qd) - lim.qd_max).max()) > 0.0:
+            # max(|q̇| - q̇_max) > 0, max(|τ_e| - τ_e_max) > 0
+            if max(map(_sub, map(abs, qd.tolist()), self._qd_max_l)) > 0.0:
                 j = int(np.argmax(np.abs(qd) - lim.qd_max))
                 flags |= F_VELOCITY
                 self.request_stop(
                     f"joint {j + 1} velocity {qd[j]:.2f} rad/s beyond {lim.qd_max[j]:.2f}", Flag.VELOCITY
                 )
-            if float((np.abs(tau_e) - lim.tau_e_max).max()) > 0.0:
+            if max(map(_sub, map(abs, tau_e.tolist()), self._tau_e_max_l)) > 0.0:
                 j = int(np.argmax(np.abs(tau_e) - lim.tau_e_max))
                 flags |= F_TAU_E
                 self.request_stop(
@@ -249,9 +269,13 @@ class Safety:
                     Flag.TAU_E,
                 )
             # Distance inside the soft range; negative means inside the margin (or beyond).
-            np.minimum(q - self._soft_lo, self._soft_hi - q, out=self._dist)
-            dmin = float(self._dist.min())
+            dmin = min(*map(_sub, q_i, self._soft_lo_l), *map(_sub, self._soft_hi_l, q_i))
             if dmin < 0.0:
+                np.minimum(
+                    np.subtract(q, self._soft_lo, out=tmp),
+                    np.subtract(self._soft_hi, q, out=self._tmp2),
+                    out=self._dist,
+                )
                 if dmin < -(lim.soft_margin + lim.rom_tolerance):
                     j = int(np.argmin(self._dist))
                     flags |= F_ROM
@@ -270,8 +294,8 @@ class Safety:
                 wall[:] = 0.0
             self._wall_on = dmin < 0.0
             # Joint-pair (self-collision) limits: the same wall along the half-plane's normal.
-            for pl in lim.pairs:
-                m = pl.margin_rad(q)
+            for pl, i, j, a, b, c_rad, norm in self._pairs:
+                m = -(a * q_i[i] + b * q_i[j] - c_rad) / norm  # pl.margin_rad(q), on floats
                 if m < lim.soft_margin:
                     if m < -lim.rom_tolerance:
                         flags |= F_COLLISION
@@ -290,7 +314,7 @@ class Safety:
             wall[:] = 0.0
         state = self.state  # a check above may have started a stop
         out = self._out
-        if state in (State.OK, State.CLAMPED):
+        if state is _OK or state is _CLAMPED:
             np.add(u, wall, out=out)
         else:
             hold = self._hold  # compliant hold: gravity compensation plus damping
@@ -301,7 +325,7 @@ class Safety:
                 q_ok = np.where(np.isfinite(q), q, self._q_prev)
                 hold[:] = self.dyn.gravity(q_ok) if self._have_prev else 0.0
                 hold -= lim.hold_damping * np.where(np.isfinite(qd), qd, 0.0)
-            if state == State.STOPPING:
+            if state is _STOPPING:
                 self._alpha = max(0.0, self._alpha - self.dt / lim.ramp_s)
                 if finite:
                     np.add(u, wall, out=out)
@@ -316,9 +340,9 @@ class Safety:
                 if self._releasing:
                     self._release = max(0.0, self._release - self.dt / lim.release_s)
                 np.multiply(hold, self._release, out=out)
-        if not finite and not math.isfinite(float(out.sum())):
+        if not finite and not math.isfinite(float(_sum(out))):
             out[:] = 0.0
-        if float((np.abs(out) - lim.tau_max).max()) > 0.0:
+        if float(_max(np.subtract(np.abs(out, out=tmp), lim.tau_max, out=tmp))) > 0.0:
             flags |= F_TORQUE_SAT
             self._raise(Flag.TORQUE_SAT, "command saturated at the torque limit")
             np.clip(out, -lim.tau_max, lim.tau_max, out=cmd.u)
@@ -326,11 +350,12 @@ class Safety:
             cmd.u[:] = out
         if flags & F_ROM_SOFT:
             self._raise(Flag.ROM_SOFT, "range-of-motion soft margin reached")
-        if self.state == State.OK and flags & (F_TORQUE_SAT | F_ROM_SOFT):
+        state = self.state
+        if state is _OK and flags & F_CLAMPING:
             self.state = State.CLAMPED
-        elif self.state == State.CLAMPED and not flags & (F_TORQUE_SAT | F_ROM_SOFT):
+        elif state is _CLAMPED and not flags & F_CLAMPING:
             self.state = State.OK
-        cmd.mode = DriveMode.TORQUE
+        cmd.mode = _TORQUE
         self._flags = flags | self._stop_flags
         return cmd
 
@@ -346,3 +371,9 @@ F_NONFINITE = int(Flag.NONFINITE)
 F_BACKEND = int(Flag.BACKEND_FAULT)
 F_COLLISION = int(Flag.COLLISION)
 F_IMPLAUSIBLE = int(Flag.IMPLAUSIBLE)
+F_ESTOP = int(Flag.ESTOP)
+F_CLAMPING = F_TORQUE_SAT | F_ROM_SOFT
+# Enum members as module constants (``is`` instead of an enum attribute lookup and __eq__).
+_OK, _CLAMPED, _STOPPING, _ESTOPPED = State.OK, State.CLAMPED, State.STOPPING, State.ESTOPPED
+_TORQUE = DriveMode.TORQUE
+_sum, _max = np.add.reduce, np.maximum.reduce

@@ -30,7 +30,14 @@ from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Controller, Mode, Reference, Worker
 from exoapp.runtime.clock import Clock
 from exoapp.runtime.ring import Ring
-from exoapp.runtime.signals import TickRecord
+from exoapp.runtime.signals import SLICES, TickRecord
+
+# Row indices of the scalar columns, for the tick (``rec.set`` looks each name up).
+_I_T, _I_TICK, _I_LABEL = SLICES["t"].start, SLICES["tick"].start, SLICES["label_anomaly"].start
+_I_SCORE, _I_W, _I_LATE = SLICES["anomaly_score"].start, SLICES["w"].start, SLICES["late_s"].start
+_I_OVERRUN, _I_STATE = SLICES["overrun"].start, SLICES["safety_state"].start
+_I_FLAGS, _I_TICK_S = SLICES["safety_flags"].start, SLICES["tick_s"].start
+_TORQUE = DriveMode.TORQUE
 
 
 @dataclass
@@ -158,6 +165,8 @@ class ControlLoop:
         every = [max(1, round(w.period_s / dt)) for w in self.workers]
         next_due = [0] * len(self.workers)
         perf = time.perf_counter
+        row = rec.row
+        safety, stats, ring = self.safety, self.stats, self.ring
         t0 = clock.now()
         k = 0
         half = 0.5 * dt
@@ -198,8 +207,8 @@ class ControlLoop:
                     self.backend.estop()  # drives off at the backend too, latched
                     self._estop_sent = True
                 # ---- record what this tick saw, before write() refreshes the sensors in place
-                rec.set("t", wake - t0 if realtime else t)
-                rec.set("tick", k)
+                row[_I_T] = wake - t0 if realtime else t
+                row[_I_TICK] = k
                 rec.q[:] = s.q
                 rec.qd[:] = s.qd
                 rec.theta[:] = s.theta
@@ -208,28 +217,28 @@ class ControlLoop:
                 rec.tau_j[:] = s.tau_j
                 rec.tau_e[:] = s.tau_e
                 rec.q_h[:] = s.q_h
-                rec.set("label_anomaly", 1.0 if self._truth and self._truth["label_anomaly"] else 0.0)
+                row[_I_LABEL] = 1.0 if self._truth and self._truth["label_anomaly"] else 0.0
                 self.backend.write(cmd)
                 rec.q_r[:] = ref.q_r
                 rec.q_d[:] = ref.q_d
                 rec.qd_d[:] = ref.qd_d
                 rec.z[:] = self.ctrl.z
-                rec.u[:] = cmd.u if cmd.mode == DriveMode.TORQUE else 0.0
-                rec.set("anomaly_score", ref.anomaly_score)
-                rec.set("w", self.ctrl.w)
-                rec.set("late_s", late)
+                rec.u[:] = cmd.u if cmd.mode == _TORQUE else 0.0
+                row[_I_SCORE] = ref.anomaly_score
+                row[_I_W] = self.ctrl.w
+                row[_I_LATE] = late
                 overrun = late > half
-                rec.set("overrun", 1.0 if overrun else 0.0)
-                rec.set("safety_state", int(self.safety.state))
-                rec.set("safety_flags", self.safety.flag_bits)
+                row[_I_OVERRUN] = 1.0 if overrun else 0.0
+                row[_I_STATE] = int(safety.state)
+                row[_I_FLAGS] = safety.flag_bits
                 if overrun:
-                    self.stats.missed += 1
-                self.stats.late_max_s = max(self.stats.late_max_s, late)
-                rec.set("tick_s", perf() - w0)
+                    stats.missed += 1
+                stats.late_max_s = max(stats.late_max_s, late)
+                row[_I_TICK_S] = perf() - w0
                 if backpressure:
-                    while self.ring.free() == 0 and not self.stop_event.is_set():
+                    while ring.free() == 0 and not self.stop_event.is_set():
                         time.sleep(0.001)
-                self.ring.push(rec.row)
+                ring.push(row)
                 k += 1
                 # A planned end ticks on (drives released) to the full duration; an early stop
                 # (safety, Ctrl-C, SIGTERM) ends the session as soon as the arm is down.

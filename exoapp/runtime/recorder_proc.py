@@ -14,6 +14,8 @@ and leaves the session marked incomplete.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import socket
 import subprocess
@@ -118,32 +120,53 @@ def _child(
             conn.send(("error", f"{type(e).__name__}: {e}"))
             return
         conn.send(("path", str(writer.path)))
-        summary: dict[str, Any] | None = None
-        while summary is None:
-            if conn.poll(flush_s):
-                msg = conn.recv()
-                kind = msg[0]
-                if kind == "events":
-                    for t, tick, ek, message, extra in msg[1]:
-                        writer.log_event(t, tick, ek, message, **extra)
-                elif kind == "close":
-                    rows = ring.drain()
-                    if len(rows):
-                        writer.write_batch(rows)
-                    summary = writer.close(msg[1], status=msg[2])
-                    conn.send(("summary", summary))
-                    break
-            rows = ring.drain()
-            if len(rows):
-                writer.write_batch(rows)
-            if os.getppid() != parent_pid:  # the parent was killed: keep what we have
+        try:
+            _serve(writer, ring, conn, parent_pid, flush_s)
+        except (OSError, SessionError) as e:  # a full disk, a vanished folder: the parent stops safely
+            full = getattr(e, "errno", None) == errno.ENOSPC or "No space left" in str(e)
+            hint = (
+                ""
+                if "disk space" in str(e)
+                else (" (free disk space)" if full else " (check the sessions folder)")
+            )
+            with contextlib.suppress(OSError):
+                conn.send(
+                    (
+                        "failed",
+                        f"cannot write the session {writer.path}: {e}{hint}; "
+                        "the files written so far are kept",
+                    )
+                )
+    finally:
+        ring.close()
+
+
+def _serve(writer: Any, ring: SharedRing, conn: Connection, parent_pid: int, flush_s: float) -> None:
+    """Drain the ring into the writer until the parent says close (or is gone)."""
+    summary: dict[str, Any] | None = None
+    while summary is None:
+        if conn.poll(flush_s):
+            msg = conn.recv()
+            kind = msg[0]
+            if kind == "events":
+                for t, tick, ek, message, extra in msg[1]:
+                    writer.log_event(t, tick, ek, message, **extra)
+            elif kind == "close":
                 rows = ring.drain()
                 if len(rows):
                     writer.write_batch(rows)
-                writer.close({"stopped_by": "control process died"}, status="incomplete")
-                return
-    finally:
-        ring.close()
+                summary = writer.close(msg[1], status=msg[2])
+                conn.send(("summary", summary))
+                break
+        rows = ring.drain()
+        if len(rows):
+            writer.write_batch(rows)
+        if os.getppid() != parent_pid:  # the parent was killed: keep what we have
+            rows = ring.drain()
+            if len(rows):
+                writer.write_batch(rows)
+            writer.close({"stopped_by": "control process died"}, status="incomplete")
+            return
 
 
 class RecorderProcess:
@@ -161,6 +184,9 @@ class RecorderProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "exoapp.runtime.recorder_proc", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
+            # Rerun warns once per session that the .rrd has no footer (our choice: see
+            # RRD_WRITE_FOOTER); keep its other warnings unless the user set RUST_LOG.
+            env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn,re_log_encoding=error")},
             stdin=subprocess.DEVNULL,
         )
         theirs.close()
@@ -188,6 +214,21 @@ class RecorderProcess:
             f"the recorder process did not answer ({kind})", hint="check disk space and the sessions folder"
         )
 
+    def alive(self) -> bool:
+        """Whether the recorder process still runs (it exits on a write failure such as a full disk)."""
+        return self.proc.poll() is None
+
+    def failure(self) -> str:
+        """Why the recorder stopped, if it said (its last message), else an empty string."""
+        try:
+            while self._conn.poll(0):
+                got, value = self._conn.recv()
+                if got == "failed":
+                    self._failure = str(value)
+        except (EOFError, OSError):
+            pass
+        return getattr(self, "_failure", "")
+
     def send_events(self, events: list[tuple[float, int, str, str, dict[str, Any]]]) -> None:
         if events:
             self._conn.send(("events", events))
@@ -197,6 +238,10 @@ class RecorderProcess:
         if self._closed:
             raise SessionError("session already closed")
         self._closed = True
+        if not self.alive():
+            why = self.failure() or f"it exited with code {self.proc.returncode}"
+            self._shutdown()
+            raise SessionError(f"the session recorder stopped: {why}")
         self._conn.send(("close", summary_extra, status))
         try:
             summary: dict[str, Any] = self._expect("summary", timeout=120.0)

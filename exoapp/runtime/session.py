@@ -28,7 +28,7 @@ from exoapp.backends.faults import Fault, FaultyBackend
 from exoapp.backends.sim.scenario import Scenario, default_scenario, load_scenario
 from exoapp.config import AppConfig, load_config, to_dict
 from exoapp.control.impedance import FrictionModel, ImpedanceController
-from exoapp.control.safety import Safety, SafetyLimits
+from exoapp.control.safety import Flag, Safety, SafetyLimits
 from exoapp.errors import ExoappError
 from exoapp.modes.base import Mode, ModeContext
 from exoapp.modes.registry import load_mode
@@ -236,12 +236,23 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             ):
                 wall0 = time.perf_counter()
                 thread.start()
+                recorder_lost = False
                 while thread.is_alive():
                     thread.join(timeout=0.1)
-                    recorder.send_events(events.drain())
+                    if not recorder_lost and not recorder.alive():
+                        # Nothing records any more (disk full, killed): stop the robot safely
+                        # rather than run on unrecorded.
+                        recorder_lost = True
+                        events("session.recorder_died", recorder.failure() or "the recorder process exited")
+                        safety.request_stop("the session recorder died", Flag.BACKEND_FAULT)
+                        loop.stop_event.set()
+                        continue
+                    if not recorder_lost:
+                        recorder.send_events(events.drain())
                     if progress is not None:
                         progress(loop.t, duration_s)
-                recorder.send_events(events.drain())
+                if not recorder_lost:
+                    recorder.send_events(events.drain())
                 wall_s = time.perf_counter() - wall0
             mode_summary: dict[str, Any] = {}
             try:

@@ -40,6 +40,9 @@ Why it is built this way:
 * The stream is flushed after every batch, so a killed run leaves a ``.rrd`` readable up to the
   last flush, without footer and possibly with a torn last message: :mod:`exoapp.sessions.readers`
   reads such a file up to its last complete message.
+* The footer a clean close writes costs memory for the whole session: rerun keeps every chunk's
+  metadata until then (:data:`RRD_WRITE_FOOTER`), so the recorder grows with the number of batches
+  written. Everything else the writer keeps is bounded.
 * The summary is accumulated batch by batch (:class:`~exoapp.sessions.summary.SummaryAccumulator`),
   never by re-reading the Parquet at close.
 
@@ -95,6 +98,12 @@ SUMMARY_FILE = "summary.json"
 
 ANIMATION_RATE_HZ = 40.0  # Hz, rate of the 3D joint animation in the .rrd (signals keep every tick)
 RRD_FLUSH_TIMEOUT_S = 10.0  # s, longest wait for the .rrd to reach the disk before giving up
+# The .rrd footer (chunk manifest) makes a closed file randomly accessible (RrdReader.store()), but
+# to write it rerun's file sink keeps every chunk's metadata in memory until close: ~2 kB a chunk,
+# ~70 chunks a batch (one per entity), measured +17 MB per wall-clock minute in the recorder at 2
+# batches a second. False keeps the recorder flat (measured 0.03 MB/min); readers then scan the file
+# (as for a killed session) and `rerun rrd optimize` can add the footer afterwards.
+RRD_WRITE_FOOTER = False
 PARQUET_COMPRESSION = "snappy"  # readable everywhere; ~1 ms a 500-row part (zstd: twice that)
 ROBOT_ENTITY = "/robot"  # the URDF model, its static and animated joint transforms live below
 EVENTS_ENTITY = "/events"
@@ -411,7 +420,11 @@ class _RerunSink:
         ]
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         try:
-            self.rec.save(path, default_blueprint=default_blueprint(tree.root_link().name))
+            self.rec.save(
+                path,
+                default_blueprint=default_blueprint(tree.root_link().name),
+                write_footer=RRD_WRITE_FOOTER,
+            )
             self.rec.send_recording_name(recording_id)
             self.rec.log(ROBOT_ENTITY, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             tree.log_urdf_to_recording(self.rec)
@@ -469,7 +482,7 @@ class _RerunSink:
         self.flush()
 
     def close(self) -> None:
-        """Flush and disconnect; the file sink writes the .rrd footer (chunk manifest) now."""
+        """Flush and disconnect; the file sink writes the .rrd footer (chunk manifest) now, if on."""
         try:
             self.flush()
         finally:

@@ -11,9 +11,11 @@ What is kept, and why:
   non-finite samples (q_d is NaN before the first plan, for example) are left out and counted, so
   one NaN does not turn the whole figure into NaN;
 * the running maximum of the range-of-motion excursion beyond ``[q_min, q_max]``;
-* the lateness ``late_s`` and tick duration ``tick_s`` of *every* tick, as growing float32 arrays
-  (4 bytes a tick: 2.4 MB per signal for ten minutes at 1 kHz). Percentiles are then exact, not
-  quantised by a histogram, and float32's 7 significant digits are far below the clock's resolution;
+* the lateness ``late_s`` and tick duration ``tick_s`` of every tick as fixed-size log-spaced
+  histograms (:class:`LogHistogram`: 1 ns to 10 s, 200 bins a decade, 16 kB each), plus the exact
+  maximum. Memory stays the same however long the session runs; a percentile is the centre of its
+  bin, within 0.6 % of the value at that rank (1 ns absolute below 1 ns), far finer than the
+  lateness figures need;
 * counts: ticks, overruns, label_anomaly ticks, missing tick indices (gaps), events by kind.
 
 All figures are SI except the ``*_deg`` ones, which are for people reading the summary.
@@ -34,25 +36,62 @@ F64 = NDArray[np.float64]
 SAFETY_PREFIX = "safety."
 MAX_SAFETY_EVENTS = 1000  # summary.json keeps at most this many safety events (events.jsonl has all)
 
+HIST_LO_S = 1e-9  # s, lowest bin edge of the lateness and tick-duration histograms
+HIST_LOG_LO = -9
+HIST_DECADES = 10  # 1 ns to 10 s
+HIST_BINS_PER_DECADE = 200  # bin ratio 1.0116: a bin's centre is within 0.58 % of its values
 
-class _GrowingArray:
-    """An append-only float32 array with amortised O(1) appends (capacity doubles)."""
 
-    def __init__(self, capacity: int = 1 << 16) -> None:
-        self._data = np.empty(capacity, dtype=np.float32)
-        self._n = 0
+class LogHistogram:
+    """Counts of non-negative durations (s) in log-spaced bins: fixed size, percentiles within 0.6 %.
 
-    def extend(self, values: F64) -> None:
-        n = len(values)
-        if self._n + n > len(self._data):
-            new = np.empty(max(2 * len(self._data), self._n + n), dtype=np.float32)
-            new[: self._n] = self._data[: self._n]
-            self._data = new
-        self._data[self._n : self._n + n] = values
-        self._n += n
+    Bins span :data:`HIST_LO_S` to :data:`HIST_HI_S` with :data:`HIST_BINS_PER_DECADE` a decade
+    (bin edges a ratio 10^(1/200) = 1.0116 apart), so the centre of a bin (geometric mean of its
+    edges) is within 0.58 % of any value in it. Values below 1 ns (0 in ``--fast``, where the clock
+    jumps to each deadline) share an underflow bin, which reports its largest value, values above
+    10 s an overflow bin; the exact minimum and maximum are kept and bound every estimate. NaN is
+    left out.
+    """
 
-    def values(self) -> NDArray[np.float32]:
-        return self._data[: self._n]
+    def __init__(self) -> None:
+        self._n_bins = HIST_DECADES * HIST_BINS_PER_DECADE
+        self.counts = np.zeros(self._n_bins + 2, dtype=np.int64)  # [underflow, bins..., overflow]
+        self.n = 0
+        self.min = math.inf
+        self.max = -math.inf
+        self._under_max = -math.inf  # the largest value in the underflow bin
+
+    def add(self, values: F64) -> None:
+        x = np.asarray(values, dtype=np.float64)
+        x = x[np.isfinite(x)]
+        if len(x) == 0:
+            return
+        self.n += len(x)
+        self.min = min(self.min, float(x.min()))
+        self.max = max(self.max, float(x.max()))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pos = (np.log10(np.maximum(x, 0.0)) - HIST_LOG_LO) * HIST_BINS_PER_DECADE
+        # -inf (x <= 0) and anything below 1 ns go to bin 0, above 10 s to the last.
+        idx = np.clip(np.floor(pos), -1, self._n_bins).astype(np.int64) + 1
+        self.counts += np.bincount(idx, minlength=len(self.counts))
+        if self.counts[0]:
+            under = x[idx == 0]
+            if len(under):
+                self._under_max = max(self._under_max, float(under.max()))
+
+    def percentile(self, p: float) -> float:
+        """The value at rank ``floor((n - 1)·p/100)`` (NumPy's lower rank), as its bin's centre."""
+        if self.n == 0:
+            return math.nan
+        rank = math.floor((self.n - 1) * p / 100.0)
+        b = int(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
+        if b == 0:
+            value = self._under_max  # underflow: below 1 ns
+        elif b > self._n_bins:
+            value = self.max  # overflow: above 10 s
+        else:
+            value = 10.0 ** (HIST_LOG_LO + (b - 0.5) / HIST_BINS_PER_DECADE)
+        return min(max(value, self.min), self.max)
 
 
 def _col(rows: F64, name: str) -> F64:
@@ -98,8 +137,8 @@ class SummaryAccumulator:
         self._rom_max = np.zeros(5)
         self._score_sum = 0.0
         self._score_n = 0
-        self._late = _GrowingArray()
-        self._tick_s = _GrowingArray()
+        self._late = LogHistogram()
+        self._tick_s = LogHistogram()
         self.events = 0
         self.events_by_kind: dict[str, int] = {}
         self.safety_events: list[dict[str, Any]] = []
@@ -146,8 +185,8 @@ class SummaryAccumulator:
         self._score_n += int(np.sum(ok))
         self.missed += int(np.count_nonzero(_col(rows, "overrun")))
         self.label_anomaly_ticks += int(np.count_nonzero(_col(rows, "label_anomaly")))
-        self._late.extend(_col(rows, "late_s"))
-        self._tick_s.extend(_col(rows, "tick_s"))
+        self._late.add(_col(rows, "late_s"))
+        self._tick_s.add(_col(rows, "tick_s"))
 
     def add_event(self, event: dict[str, Any]) -> None:
         """Count an event; keep the safety ones (kind ``safety.*``) for the summary."""
@@ -167,20 +206,17 @@ class SummaryAccumulator:
         """The computed part of ``summary.json`` (JSON-ready: NaN becomes null)."""
         dt = self.period_s()
         duration = 0.0 if self.ticks == 0 else self.t_last - self.t_first + (dt if math.isfinite(dt) else 0.0)
-        late = self._late.values()
-        tick_s = self._tick_s.values()
+        late, tick_s = self._late, self._tick_s
 
         def f32(x: float) -> float | None:
-            # 7 significant digits: what float32 holds (2e-4, not 0.00019999999494757503).
+            # 7 significant digits (2e-4, not 0.00019999999494757503), as the float32 columns hold.
             return _finite(float(f"{x:.7g}"))
 
-        def pct(x: NDArray[np.float32], p: float) -> float | None:
-            x = x[np.isfinite(x)]
-            return f32(float(np.percentile(x, p))) if len(x) else None
+        def pct(h: LogHistogram, p: float) -> float | None:
+            return f32(h.percentile(p)) if h.n else None
 
-        def top(x: NDArray[np.float32]) -> float | None:
-            x = x[np.isfinite(x)]
-            return f32(float(np.max(x))) if len(x) else None
+        def top(h: LogHistogram) -> float | None:
+            return f32(h.max) if h.n else None
 
         def rms(sq: F64, n: NDArray[np.int64], scale: float = 1.0) -> list[float | None]:
             with np.errstate(invalid="ignore", divide="ignore"):

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from exoapp.backends.base import Command, DriveMode, Sensors
 from exoapp.backends.sim._pybullet import p
-from exoapp.backends.sim.sea import SeaBank, friction_magnitude
+from exoapp.backends.sim.sea import SeaBank
 from exoapp.config import AppConfig
 from exoapp.errors import BackendError
 from exoapp.robot.urdf import ACTIVE_JOINTS, generate_urdf, validate_urdf
@@ -101,6 +101,7 @@ class SimBackend:
         f = sc.friction
         self._fa, self._fb = np.asarray(f.a_Nm), np.asarray(f.b_Nm)
         self._fc, self._fd = np.asarray(f.c_s_rad), np.asarray(f.d_Nms_rad)
+        self._neg_fc = -self._fc
         sn = sc.sensors
         self._sigma = np.r_[
             [sn.q_noise_rad] * 5,
@@ -130,6 +131,19 @@ class SimBackend:
         self._tau = np.zeros(5)
         self._fric = np.zeros(3)
         self._zero3 = [0.0, 0.0, 0.0]
+        # Views and scratch for _step/_measure, made once: each slice or temporary costs ~0.2-1 µs
+        # and the step runs `substeps` times a tick.
+        self._h = self.dt_s / self.substeps
+        self._tau_max2, self._neg_tau_max2 = self.tau_max[:2], -self.tau_max[:2]
+        self._tau12, self._tau_sea = self._tau[:2], self._tau[2:]
+        self._q_sea, self._qd_sea = self.q[2:], self.qd[2:]
+        self._f_av = np.zeros(3)
+        self._f_t = np.zeros(3)
+        self._spring = np.zeros(3)
+        self._noise = np.zeros(27)
+        nv = self._noise
+        self._n_q, self._n_qd, self._n_theta, self._n_thetad = nv[0:5], nv[5:10], nv[10:13], nv[13:16]
+        self._n_tau_s, self._n_tau_j, self._n_tau_e = nv[16:19], nv[19:22], nv[22:27]
         self._truth: dict[str, Any] = {
             "label_anomaly": False,
             "tau_e": self.tau_e_true,
@@ -230,12 +244,22 @@ class SimBackend:
                 u5[2:] = -2.0 * self.sea.thetad
         else:
             u5 = u
-        np.minimum(u5[:2], self.tau_max[:2], out=tau[:2])
-        np.maximum(tau[:2], -self.tau_max[:2], out=tau[:2])
-        tau[2:] = self.sea.step(u5[2:], q[2:])
+        tau12 = self._tau12
+        np.minimum(u5[:2], self._tau_max2, out=tau12)
+        np.maximum(tau12, self._neg_tau_max2, out=tau12)
+        self._tau_sea[:] = self.sea.step(u5[2:], self._q_sea)
         self.world.interaction_torque(self.t, q, qd, self.tau_e_true)
         tau += self.tau_e_true
-        fr = friction_magnitude(qd[2:], self._fa, self._fb, self._fc, self._fd)
+        # friction_magnitude(qd[2:], a, b, c, d) = a + b·exp(−c|q̇|) + d|q̇|, the same operations
+        # into preallocated buffers.
+        av, fr = self._f_av, self._f_t
+        np.abs(self._qd_sea, out=av)
+        np.multiply(self._neg_fc, av, out=fr)
+        np.exp(fr, out=fr)
+        fr *= self._fb
+        np.add(self._fa, fr, out=fr)
+        av *= self._fd
+        fr += av
         p.setJointMotorControlArray(
             self.body,
             self.sea_idx,
@@ -248,38 +272,36 @@ class SimBackend:
             self.body, self.jidx, p.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=c
         )
         p.stepSimulation(physicsClientId=c)
-        self.t += self.dt_s / self.substeps
+        self.t += self._h
         states = p.getJointStates(self.body, self.jidx, physicsClientId=c)
-        for k in range(5):
-            st = states[k]
-            q[k] = st[0]
-            qd[k] = st[1]
-        for k in range(3):
-            self.tau_f_true[k] = states[2 + k][3]  # the friction motor's applied torque
+        q[:] = [st[0] for st in states]
+        qd[:] = [st[1] for st in states]
+        self.tau_f_true[:] = [st[3] for st in states[2:]]  # the friction motor's applied torque
 
     def _measure(self) -> None:
         """Fill the sensor snapshot from the true state: noise, bias, quantization.
 
-        One normal draw of all 27 noise values per tick, scaled by a preallocated sigma vector.
+        One normal draw of all 27 noise values per tick into a preallocated buffer, scaled by a
+        preallocated sigma vector.
         """
         s = self.sensors
-        noise = self.rng.standard_normal(27)
+        noise = self.rng.standard_normal(out=self._noise)
         noise *= self._sigma
         s.t_s = self.t
         q = s.q
-        np.add(self.q, noise[0:5], out=q)
+        np.add(self.q, self._n_q, out=q)
         if self._quant > 0:
             q /= self._quant
-            np.round(q, out=q)
+            q.round(out=q)  # what np.round calls, without its wrapper
             q *= self._quant
-        np.add(self.qd, noise[5:10], out=s.qd)
-        np.add(self.sea.theta, noise[10:13], out=s.theta)
-        np.add(self.sea.thetad, noise[13:16], out=s.thetad)
-        spring = self.sea.spring_torque(self.q[2:])
-        np.add(spring, noise[16:19], out=s.tau_s)
+        np.add(self.qd, self._n_qd, out=s.qd)
+        np.add(self.sea.theta, self._n_theta, out=s.theta)
+        np.add(self.sea.thetad, self._n_thetad, out=s.thetad)
+        spring = self.sea.spring_torque(self._q_sea, out=self._spring)
+        np.add(spring, self._n_tau_s, out=s.tau_s)
         np.add(spring, self.tau_f_true, out=s.tau_j)
-        s.tau_j += noise[19:22]
+        s.tau_j += self._n_tau_j
         np.add(self.tau_e_true, self._tau_e_bias, out=s.tau_e)
-        s.tau_e += noise[22:27]
+        s.tau_e += self._n_tau_e
         s.age_q_h_s = self.world.healthy_side(self.t, s.q_h)
         self._truth["label_anomaly"] = self.world.label(self.t)

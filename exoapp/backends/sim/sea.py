@@ -26,7 +26,7 @@ class SeaBank:
         self.theta = np.zeros(3)
         self.thetad = np.zeros(3)
         self.set_dt(dt_s)
-        self._u = np.zeros(3)
+        self._u = np.zeros(3)  # the saturated torque of the last step
         self.tau_avg = np.zeros(3)  # average spring torque over the last step (applied to the link)
 
     def set_dt(self, dt_s: float) -> None:
@@ -37,6 +37,23 @@ class SeaBank:
         self._c, self._s = np.cos(wt), np.sin(wt)
         self._mean_c = self._s / wt  # mean of cos(wt) over the step
         self._mean_s = (1.0 - self._c) / wt  # mean of sin(wt) over the step
+        # Per-joint constants as Python floats for step(): three joints, so plain float arithmetic
+        # (the same IEEE operations numpy does element-wise) beats a numpy call per operation.
+        self._per_joint = list(
+            zip(
+                self.K.tolist(),
+                w.tolist(),
+                self._c.tolist(),
+                self._s.tolist(),
+                self._mean_c.tolist(),
+                self._mean_s.tolist(),
+                self.tau_max.tolist(),
+                self._neg_tau_max.tolist(),
+                self.speed_max.tolist(),
+                self._neg_speed_max.tolist(),
+                strict=True,
+            )
+        )
 
     def reset(self, q_sea: Vec) -> None:
         """Springs relaxed at the joints' positions, motors at rest."""
@@ -44,24 +61,45 @@ class SeaBank:
         self.thetad[:] = 0.0
 
     def step(self, u: Vec, q_sea: Vec) -> Vec:
-        """Advance one step under motor torque u (saturated); returns the mean spring torque."""
-        np.minimum(u, self.tau_max, out=self._u)  # np.clip costs 3x as much on 3-vectors
-        np.maximum(self._u, self._neg_tau_max, out=self._u)
-        theta_eq = q_sea + self._u / self.K
-        e0 = self.theta - theta_eq
-        v0 = self.thetad
-        w = self.w
-        self.tau_avg[:] = self._u + self.K * (e0 * self._mean_c + v0 / w * self._mean_s)
-        e1 = e0 * self._c + v0 / w * self._s
-        v1 = -e0 * w * self._s + v0 * self._c
-        self.theta[:] = theta_eq + e1
-        np.minimum(v1, self.speed_max, out=self.thetad)
-        np.maximum(self.thetad, self._neg_speed_max, out=self.thetad)
+        """Advance one step under motor torque u (saturated); returns the mean spring torque.
+
+        With e = θ − θ_eq, θ_eq = q + u/K and ω = √(K/B), over the step h::
+
+            e(h) = e₀ cos ωh + (θ̇₀/ω) sin ωh        θ̇(h) = −e₀ ω sin ωh + θ̇₀ cos ωh
+            τ_avg = u + K (e₀ mean(cos) + (θ̇₀/ω) mean(sin))
+
+        Computed per joint on floats (min/max keep NaN as np.minimum/np.maximum do).
+        """
+        uc, tau_avg, theta, thetad = [], [], [], []
+        for (K, w, c, s, mc, ms, tmax, ntmax, vmax, nvmax), u_in, qi, th, v0 in zip(
+            self._per_joint,
+            u.tolist(),
+            q_sea.tolist(),
+            self.theta.tolist(),
+            self.thetad.tolist(),
+            strict=True,
+        ):
+            ui = max(min(u_in, tmax), ntmax)  # NaN stays NaN (first argument)
+            teq = qi + ui / K
+            e0 = th - teq
+            vw = v0 / w
+            uc.append(ui)
+            tau_avg.append(ui + K * (e0 * mc + vw * ms))
+            theta.append(teq + (e0 * c + vw * s))
+            thetad.append(max(min(-e0 * w * s + v0 * c, vmax), nvmax))
+        self._u[:] = uc
+        self.tau_avg[:] = tau_avg
+        self.theta[:] = theta
+        self.thetad[:] = thetad
         return self.tau_avg
 
-    def spring_torque(self, q_sea: Vec) -> Vec:
-        """τ_o = K(θ − q), what the potentiometers measure."""
-        return self.K * (self.theta - q_sea)
+    def spring_torque(self, q_sea: Vec, out: Vec | None = None) -> Vec:
+        """τ_o = K(θ − q), what the potentiometers measure (into ``out`` if given)."""
+        if out is None:
+            return self.K * (self.theta - q_sea)
+        np.subtract(self.theta, q_sea, out=out)
+        out *= self.K
+        return out
 
 
 def friction_magnitude(v: Vec, a: Vec, b: Vec, c: Vec, d: Vec) -> Vec:
