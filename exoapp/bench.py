@@ -112,6 +112,7 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
     from exoapp.config import AppConfig
     from exoapp.control.impedance import ImpedanceController
     from exoapp.control.safety import Safety, SafetyLimits
+    from exoapp.modes.base import Reference
     from exoapp.robot.dynamics import Dynamics
     from exoapp.runtime.ring import RingBuffer
     from exoapp.runtime.signals import N_COLUMNS, TickRecord
@@ -146,24 +147,15 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
 
     rec = TickRecord()
     ring = RingBuffer(4096, N_COLUMNS)
+    ref = Reference()
+    ref.q_d[:] = q_d
 
-    def logging() -> None:  # what the loop does per tick to record every signal
-        rec.set("t", 0.0)
-        rec.set("tick", 1)
-        rec.q[:] = s.q
-        rec.qd[:] = s.qd
-        rec.theta[:] = s.theta
-        rec.thetad[:] = s.thetad
-        rec.tau_s[:] = s.tau_s
-        rec.tau_j[:] = s.tau_j
-        rec.tau_e[:] = s.tau_e
-        rec.q_h[:] = s.q_h
-        rec.q_r[:] = q_d
-        rec.q_d[:] = q_d
-        rec.qd_d[:] = qd_d
-        rec.z[:] = ctrl.z
-        rec.u[:] = u
+    def logging() -> None:  # what the loop does per tick to record every signal (the same calls)
+        rec.record_sensors(s)
+        rec.record_command(ref, ctrl.z, u)
         for name in (
+            "t",
+            "tick",
             "anomaly_score",
             "w",
             "late_s",

@@ -80,8 +80,7 @@ def run(
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
     """Run a training session and record it under SESSIONS/<timestamp>-<mode>/."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
+    from exoapp.commands import session_bars
     from exoapp.runtime.session import RunOptions, run_session
 
     _report_incomplete(sessions)
@@ -99,18 +98,9 @@ def run(
             mode_options=_parse_options(option or []),
             overrides={"controller": {"friction_file": str(friction)}} if friction else {},
         )
-        if quiet:
-            path = run_session(opts)
-        else:
-            with Progress(
-                TextColumn("[bold]{task.description}"),
-                BarColumn(),
-                TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
-                TimeRemainingColumn(),
-                transient=True,
-            ) as bar:
-                task = bar.add_task(f"{mode} ({'realtime' if realtime else 'fast'})", total=duration or 1)
-                path = run_session(opts, progress=lambda t, total: bar.update(task, completed=t, total=total))
+        label = f"{mode} ({'realtime' if realtime else 'fast'})"
+        with session_bars(quiet) as bar:
+            path = run_session(opts, progress=(lambda t, total: bar(label, t, total)) if bar else None)
     except ExoappError as e:
         _fail(e)
         return

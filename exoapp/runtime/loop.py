@@ -209,21 +209,10 @@ class ControlLoop:
                 # ---- record what this tick saw, before write() refreshes the sensors in place
                 row[_I_T] = wake - t0 if realtime else t
                 row[_I_TICK] = k
-                rec.q[:] = s.q
-                rec.qd[:] = s.qd
-                rec.theta[:] = s.theta
-                rec.thetad[:] = s.thetad
-                rec.tau_s[:] = s.tau_s
-                rec.tau_j[:] = s.tau_j
-                rec.tau_e[:] = s.tau_e
-                rec.q_h[:] = s.q_h
+                rec.record_sensors(s)
                 row[_I_LABEL] = 1.0 if self._truth and self._truth["label_anomaly"] else 0.0
                 self.backend.write(cmd)
-                rec.q_r[:] = ref.q_r
-                rec.q_d[:] = ref.q_d
-                rec.qd_d[:] = ref.qd_d
-                rec.z[:] = self.ctrl.z
-                rec.u[:] = cmd.u if cmd.mode == _TORQUE else 0.0
+                rec.record_command(ref, self.ctrl.z, cmd.u if cmd.mode == _TORQUE else 0.0)
                 row[_I_SCORE] = ref.anomaly_score
                 row[_I_W] = self.ctrl.w
                 row[_I_LATE] = late

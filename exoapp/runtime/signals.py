@@ -7,8 +7,14 @@ are SI (s, rad, rad/s, N·m). Booleans are stored as 0.0/1.0 and written to Parq
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from exoapp.backends.base import Sensors
+    from exoapp.modes.base import Reference
 
 # (group, width, first index): groups of width 5 are joints 1..5, width 3 are SEA joints 3..5.
 GROUPS: tuple[tuple[str, int, int], ...] = (
@@ -65,6 +71,25 @@ class TickRecord:
         self.tau_s, self.tau_j, self.tau_e, self.q_h = v["tau_s"], v["tau_j"], v["tau_e"], v["q_h"]
         self.q_r, self.q_d, self.qd_d, self.z, self.u = v["q_r"], v["q_d"], v["qd_d"], v["z"], v["u"]
         self.q_h[:] = np.nan
+
+    def record_sensors(self, s: Sensors) -> None:
+        """Copy what the tick saw (call before ``backend.write`` refreshes the sensors in place)."""
+        self.q[:] = s.q
+        self.qd[:] = s.qd
+        self.theta[:] = s.theta
+        self.thetad[:] = s.thetad
+        self.tau_s[:] = s.tau_s
+        self.tau_j[:] = s.tau_j
+        self.tau_e[:] = s.tau_e
+        self.q_h[:] = s.q_h
+
+    def record_command(self, ref: Reference, z: NDArray[np.float64], u: NDArray[np.float64] | float) -> None:
+        """Copy the reference, the impedance vector and the command that left."""
+        self.q_r[:] = ref.q_r
+        self.q_d[:] = ref.q_d
+        self.qd_d[:] = ref.qd_d
+        self.z[:] = z
+        self.u[:] = u
 
     def set(self, group: str, value: float) -> None:
         """Set a scalar column (t, tick, w, ...)."""
