@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -19,20 +20,68 @@ from exoapp.robot.urdf import validate_urdf
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
-scalars = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
-                    st.booleans(), st.text(max_size=12))
-values = st.recursive(scalars, lambda c: st.lists(c, max_size=6) | st.dictionaries(
-    st.sampled_from(["kind", "start_s", "end_s", "joints", "K_d", "rate_hz", "abar", "file",
-                     "body_mass_kg", "amplitude_deg", "x"]), c, max_size=5), max_leaves=20)
-KEYS = ["loop", "robot", "sea", "sim", "controller", "safety", "recorder", "patient", "motion",
-        "stream", "events", "friction", "name", "duration_s", "rate_hz", "K_d", "bogus"]
+scalars = st.one_of(
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.booleans(),
+    st.text(max_size=12),
+)
+values = st.recursive(
+    scalars,
+    lambda c: (
+        st.lists(c, max_size=6)
+        | st.dictionaries(
+            st.sampled_from(
+                [
+                    "kind",
+                    "start_s",
+                    "end_s",
+                    "joints",
+                    "K_d",
+                    "rate_hz",
+                    "abar",
+                    "file",
+                    "body_mass_kg",
+                    "amplitude_deg",
+                    "x",
+                ]
+            ),
+            c,
+            max_size=5,
+        )
+    ),
+    max_leaves=20,
+)
+KEYS = [
+    "loop",
+    "robot",
+    "sea",
+    "sim",
+    "controller",
+    "safety",
+    "recorder",
+    "patient",
+    "motion",
+    "stream",
+    "events",
+    "friction",
+    "name",
+    "duration_s",
+    "rate_hz",
+    "K_d",
+    "bogus",
+]
 tables = st.dictionaries(st.sampled_from(KEYS), values, max_size=6)
 
 
 def _loaders() -> list[tuple[str, Any]]:
-    return [("config.toml", load_config), ("scenario.toml", load_scenario),
-            ("friction.toml", FrictionModel.load), ("trial.csv", load_trial),
-            ("trial.npz", load_npz)]
+    return [
+        ("config.toml", load_config),
+        ("scenario.toml", load_scenario),
+        ("friction.toml", FrictionModel.load),
+        ("trial.csv", load_trial),
+        ("trial.npz", load_npz),
+    ]
 
 
 def _only_clear_errors(name: str, loader: Any, data: bytes) -> None:
@@ -72,7 +121,5 @@ def test_random_toml(obj: dict[str, Any]) -> None:
 @FUZZ
 @given(st.text(max_size=300))
 def test_random_urdf_text(text: str) -> None:
-    try:
+    with contextlib.suppress(ExoappError):
         validate_urdf(text)
-    except ExoappError:
-        pass

@@ -173,8 +173,24 @@ def test_sigkill_partway_leaves_readable_files(tmp_path: Path) -> None:
     info = readers.session_info(session)
     assert info.status != "complete"
     nxt = subprocess.run(
-        [sys.executable, "-m", "exoapp.cli", "run", "--duration", "0.5", "--fast", "--quiet",
-         "--sessions", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "exoapp.cli",
+            "run",
+            "--duration",
+            "0.5",
+            "--fast",
+            "--quiet",
+            "--sessions",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert nxt.returncode == 0, nxt.stderr
     assert f"session {session.name} is {info.status}" in nxt.stderr and "kept" in nxt.stderr
     assert readers.read_signals(session).num_rows == len(ticks)  # untouched

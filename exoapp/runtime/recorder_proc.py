@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -124,6 +125,8 @@ def _child(
             _serve(writer, ring, conn, parent_pid, flush_s)
         except (OSError, SessionError) as e:  # a full disk, a vanished folder: the parent stops safely
             full = getattr(e, "errno", None) == errno.ENOSPC or "No space left" in str(e)
+            with contextlib.suppress(OSError):  # rerun's own error does not carry the errno
+                full = full or shutil.disk_usage(writer.path).free < 4 * 2**20
             hint = (
                 ""
                 if "disk space" in str(e)
@@ -184,9 +187,10 @@ class RecorderProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "exoapp.runtime.recorder_proc", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
-            # Rerun warns once per session that the .rrd has no footer (our choice: see
-            # RRD_WRITE_FOOTER); keep its other warnings unless the user set RUST_LOG.
-            env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn,re_log_encoding=error")},
+            # Rerun's Rust log would print to the operator's terminal (a warning per session that
+            # the .rrd has no footer, our choice: RRD_WRITE_FOOTER; errors that our own message
+            # already reports in one line). Off unless the user sets RUST_LOG.
+            env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "off")},
             stdin=subprocess.DEVNULL,
         )
         theirs.close()
@@ -205,6 +209,10 @@ class RecorderProcess:
                 if got == "error":
                     self._shutdown()
                     raise SessionError(f"session could not start: {value}")
+                if got == "failed":  # a write failed (full disk) while we waited for an answer
+                    self._failure = str(value)
+                    self._shutdown()
+                    raise SessionError(f"the session recorder stopped: {value}")
                 if got == kind:
                     return value
             elif self.proc.poll() is not None:
