@@ -127,11 +127,7 @@ def _child(
             full = getattr(e, "errno", None) == errno.ENOSPC or "No space left" in str(e)
             with contextlib.suppress(OSError):  # rerun's own error does not carry the errno
                 full = full or shutil.disk_usage(writer.path).free < 4 * 2**20
-            hint = (
-                ""
-                if "disk space" in str(e)
-                else (" (free disk space)" if full else " (check the sessions folder)")
-            )
+            hint = " (the disk is full: free disk space)" if full else " (check the sessions folder)"
             with contextlib.suppress(OSError):
                 conn.send(
                     (
