@@ -207,6 +207,17 @@ class EventConfig:
     def active(self, t: float) -> bool:
         return self.start_s <= t < self.end_s
 
+    def _check_per_joint(self, name: str, prefix: str, source: str) -> None:
+        """A per-joint parameter holds one value (for all listed joints) or one per joint."""
+        n = len(getattr(self, name))
+        if n not in (1, len(self.joints)):
+            raise ConfigError(
+                prefix + name,
+                f"{n} values for {len(self.joints)} joints",
+                source=source,
+                hint="give one value, or one per listed joint",
+            )
+
     def validate(self, prefix: str = "", source: str = "") -> None:
         if self.end_s <= self.start_s:
             raise ConfigError(
@@ -275,13 +286,7 @@ class DeviationEvent(EventConfig):
 
     def validate(self, prefix: str = "", source: str = "") -> None:
         super().validate(prefix, source)
-        if len(self.offset_deg) not in (1, len(self.joints)):
-            raise ConfigError(
-                prefix + "offset_deg",
-                f"{len(self.offset_deg)} values for {len(self.joints)} joints",
-                source=source,
-                hint="give one value, or one per listed joint",
-            )
+        self._check_per_joint("offset_deg", prefix, source)
 
 
 @dataclass(frozen=True)
@@ -297,13 +302,7 @@ class PushEvent(EventConfig):
 
     def validate(self, prefix: str = "", source: str = "") -> None:
         super().validate(prefix, source)
-        if len(self.torque_Nm) not in (1, len(self.joints)):
-            raise ConfigError(
-                prefix + "torque_Nm",
-                f"{len(self.torque_Nm)} values for {len(self.joints)} joints",
-                source=source,
-                hint="give one value, or one per listed joint",
-            )
+        self._check_per_joint("torque_Nm", prefix, source)
 
 
 @dataclass(frozen=True)
@@ -321,13 +320,7 @@ class SpasmEvent(EventConfig):
 
     def validate(self, prefix: str = "", source: str = "") -> None:
         super().validate(prefix, source)
-        if len(self.torque_Nm) not in (1, len(self.joints)):
-            raise ConfigError(
-                prefix + "torque_Nm",
-                f"{len(self.torque_Nm)} values for {len(self.joints)} joints",
-                source=source,
-                hint="give one value, or one per listed joint",
-            )
+        self._check_per_joint("torque_Nm", prefix, source)
 
 
 Event = TremorEvent | ExcessiveEvent | DeviationEvent | PushEvent | SpasmEvent
