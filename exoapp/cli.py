@@ -225,9 +225,14 @@ def view(session: Annotated[Path, typer.Argument(help="a session folder")]) -> N
 
 from exoapp.commands.calibrate import calibrate_app  # noqa: E402
 from exoapp.commands.evaluate import eval_app  # noqa: E402
+from exoapp.commands.train import train_app  # noqa: E402
+
+# Model commands register themselves on train_app / eval_app when their module is imported.
+# (one import per model module below)
 
 app.add_typer(calibrate_app, name="calibrate")
 app.add_typer(eval_app, name="eval")
+app.add_typer(train_app, name="train")
 
 
 def main() -> None:  # pragma: no cover

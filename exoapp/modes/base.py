@@ -71,6 +71,9 @@ class ModeContext:
     controller: Controller  # the session's impedance controller (eqs. 3, 4, 45)
     friction: Any  # the calibrated FrictionModel, or None
     set_controller: Callable[[Controller], None]  # a mode with its own law (transparent) sets it
+    # The live anomaly detector (exoapp.detect.live.LiveDetector) when one runs, else None: its
+    # ``score`` (s) and ``grad_tau_e`` (∂f/∂τ_e, 5,) feed the refinement QP's s-state (eq. 11).
+    detector: Any = None
 
 
 class Mode(ABC):
