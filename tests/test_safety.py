@@ -184,3 +184,31 @@ def test_sensor_faults_stop(tmp_path: Path, fault: Fault, flag: Flag, kind: str)
 def test_emergency_stop_input_cuts_torque_at_once(tmp_path: Path) -> None:
     _, s, sig = _run(tmp_path, faults=[Fault("estop_input", 1.0)], duration_s=3.0)
     _assert_stopped_safely(s, sig, Flag.ESTOP, "safety.estop", within_s=0.0, estop=True)
+
+
+def test_hold_is_stable_on_the_seas(tmp_path: Path) -> None:
+    """A stop while the SEA joints move fast ends in a calm hold: the hold damps each joint where its
+    torque acts (motor velocity on joints 3-5). Damping the link velocity through the spring made
+    the motor-spring mode oscillate with growing amplitude in the hold (found in a mirroring run)."""
+    faults = [Fault("tau_e_offset", 1.6, 1.7, joint=1, value=50.0)]  # a stop at 1.6 s, mid-swing
+    path, s, _ = _run(
+        tmp_path,
+        mode="track",
+        mode_options={"amplitude_deg": [0.0, 0.0, 20.0, 25.0, 20.0], "period_s": 2.0, "ramp_s": 0.5},
+        faults=faults,
+        duration_s=4.0,
+    )
+    assert "safety.tau_e" in [e["kind"] for e in s["safety_events"]]
+    sig = readers.signals_numpy(
+        path, ["t", "safety_state", "qd_3", "qd_4", "qd_5", "tau_s_3", "tau_s_4", "tau_s_5"]
+    )
+    stopped = sig["safety_state"] == State.STOPPED
+    t_hold = sig["t"][np.argmax(stopped)]
+    # The hold while its torque ramps down (release_s = 1 s); after that the drives are off.
+    hold = stopped & (sig["t"] < t_hold + 0.9)
+    assert hold.sum() > 500
+    qd = np.abs(np.stack([sig[f"qd_{i}"] for i in (3, 4, 5)], 1)[hold])
+    tau_s = np.abs(np.stack([sig[f"tau_s_{i}"] for i in (3, 4, 5)], 1)[hold])
+    assert qd.max() < 1.0, qd.max(axis=0)
+    n = len(qd) // 4
+    assert tau_s[-n:].max() <= tau_s[:n].max() + 0.5  # no growing oscillation

@@ -318,13 +318,20 @@ class Safety:
             np.add(u, wall, out=out)
         else:
             hold = self._hold  # compliant hold: gravity compensation plus damping
+            # Damping acts on the velocity where the torque acts: joint velocity for the direct
+            # drives 1-2, motor velocity θ̇ for the SEA joints 3-5. Damping the link velocity
+            # through the spring (non-collocated) drove the motor-spring mode unstable in a hold
+            # after a stop (tests/test_safety.py::test_hold_is_stable_on_the_seas).
+            thd = s.thetad
             if finite:
                 hold[:] = self.dyn.gravity(q)
-                hold -= lim.hold_damping * qd
+                hold[:2] -= lim.hold_damping * qd[:2]
+                hold[2:] -= lim.hold_damping * thd
             else:  # hold the arm where it was last seen: a NaN must not drop it
                 q_ok = np.where(np.isfinite(q), q, self._q_prev)
                 hold[:] = self.dyn.gravity(q_ok) if self._have_prev else 0.0
-                hold -= lim.hold_damping * np.where(np.isfinite(qd), qd, 0.0)
+                hold[:2] -= lim.hold_damping * np.where(np.isfinite(qd[:2]), qd[:2], 0.0)
+                hold[2:] -= lim.hold_damping * np.where(np.isfinite(thd), thd, 0.0)
             if state is _STOPPING:
                 self._alpha = max(0.0, self._alpha - self.dt / lim.ramp_s)
                 if finite:
