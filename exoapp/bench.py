@@ -108,6 +108,7 @@ def _timeit(fn: Callable[[], object], n: int) -> dict[str, float]:
 
 def component_costs(n: int = 20000) -> dict[str, Any]:
     """Per-call costs of the tick's parts on realistic inputs (a recorded-like state)."""
+    from exoapp.refine.planner import bench_qp
     from exoapp.backends.base import Sensors
     from exoapp.config import AppConfig
     from exoapp.control.impedance import ImpedanceController
@@ -176,7 +177,7 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
         "safety_layer": _timeit(safety_apply, n),
         "controller_safety_dynamics": _timeit(control_total, n),
         "logging_per_tick": _timeit(logging, n),
-        "refinement_qp": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=5)},
+        "refinement_qp": bench_qp(),
         "predictor_32_samples": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=6)},
         "detector_score": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=7)},
     }

@@ -209,6 +209,48 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class RefinementConfig:
+    """The online trajectory refinement QP, eq. (11) (exoapp/refine/qp.py, docs/refinement.md)."""
+
+    enabled: bool = param(True, "-", "refine references with the QP (off: the reference is the command)")
+    period_s: float = param(0.01, "s", "planning period Δt (one QP per period)", lo=1e-3, hi=0.1)
+    horizon: int = param(7, "-", "prediction horizon N_p in planning steps", lo=1, hi=50)
+    q_weight: tuple[float, ...] = param((1e3,) * 5, "1/rad²", "Q: weight of ‖q_d − q_r‖², joints 1-5", lo=0)
+    r_weight: tuple[float, ...] = param(
+        (1e-3,) * 5, "s⁴/rad²", "R: weight of ‖u_d‖² (desired acceleration)", lo=0, lo_open=True
+    )
+    s_weight: float = param(1.0, "-", "w_s: weight of the anomaly state s² (the paper uses 1)", lo=0)
+    epsilon: float = param(
+        0.1,
+        "-",
+        "preemptive tuning ε: largest accepted P(q ∉ range) per step (Algorithm 1)",
+        lo=0,
+        hi=0.5,
+        lo_open=True,
+    )
+    q_min_deg: tuple[float, ...] = param(
+        (), "deg", "plan range, joints 1-5 (empty: the session range less the safety wall's margin)"
+    )
+    q_max_deg: tuple[float, ...] = param((), "deg", "plan range upper ends (empty: as q_min_deg)")
+    qd_max_rad_s: tuple[float, ...] = param(
+        (1.5,) * 5, "rad/s", "velocity bound of the plan, joints 1-5", lo=0, lo_open=True
+    )
+    qdd_max_rad_s2: tuple[float, ...] = param(
+        (10.0,) * 5, "rad/s²", "acceleration bound of the plan, joints 1-5", lo=0, lo_open=True
+    )
+    slack_linear: float = param(1e4, "1/rad", "exact penalty on a bound violation (soft bounds)", lo=0)
+    slack_quadratic: float = param(
+        1e6, "1/rad²", "quadratic penalty on a bound violation", lo=0, lo_open=True
+    )
+    max_iter: int = param(50, "-", "piqp iteration limit per plan", lo=5, hi=1000)
+    eps_abs: float = param(1e-6, "-", "piqp absolute tolerance", lo=1e-12, hi=1e-2)
+    eps_rel: float = param(1e-6, "-", "piqp relative tolerance", lo=1e-12, hi=1e-2)
+    max_failures: int = param(
+        20, "-", "consecutive failed plans (braking fallback meanwhile) that stop the session", lo=1
+    )
+
+
+@dataclass(frozen=True)
 class RecorderConfig:
     flush_period_s: float = param(0.5, "s", "ring buffer -> Parquet/Rerun flush period", lo=0.02, hi=1.0)
     ring_s: float = param(8.0, "s", "ring-buffer capacity in seconds of ticks", lo=1.0, hi=120)
@@ -232,6 +274,7 @@ class AppConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
 
     def check(self, source: str = "") -> None:
         """Cross-field checks: limits only tighten the robot's own (Tables 2 and 3)."""

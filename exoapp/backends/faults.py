@@ -17,7 +17,9 @@ import numpy as np
 
 from exoapp.backends.base import Backend, Command, Sensors
 
-FaultKind = Literal["stale", "nan", "jump", "estop_input", "device_fault", "tau_e_offset", "q_offset"]
+FaultKind = Literal[
+    "stale", "nan", "jump", "estop_input", "device_fault", "tau_e_offset", "q_offset", "q_h_jump", "q_h_nan"
+]
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,10 @@ class FaultyBackend:
                 o.q[j] += f.value
             elif f.kind == "tau_e_offset":
                 o.tau_e[j] += f.value
+            elif f.kind == "q_h_jump":  # the healthy-side capture glitches (a marker swap)
+                o.q_h[j] += f.value
+            elif f.kind == "q_h_nan":
+                o.q_h[j] = np.nan
             elif f.kind == "estop_input":
                 o.estop = True
             elif f.kind == "device_fault":

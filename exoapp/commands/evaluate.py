@@ -97,3 +97,100 @@ def backdrivability_cmd(
         typer.echo(f"  {name:<14}" + "".join(f"{x:6.3f}" for x in r[name]["tau_e_rms_Nm"]))
     typer.echo("  passes        " + "".join(f"{'yes' if p else 'NO':>6}" for p in r["passes"]))
     typer.echo(f"friction: {r['friction']['file']}")
+
+
+@eval_app.command("refinement")
+def refinement_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    seed: Annotated[int, typer.Option(help="random seed, same for every run")] = 0,
+    sessions: Annotated[
+        Path | None, typer.Option(help="keep the sessions in this folder (default: a temporary one)")
+    ] = None,
+) -> None:
+    """Figures 16 and 17: joint 2 against a 20° bound under sudden changes, with and without the
+    refinement QP; and a score field that pulls joint 1's plan out of an anomaly region."""
+    from exoapp.eval.refinement import run
+
+    try:
+        r = run(seed=seed, sessions_dir=sessions, progress=None if as_json else typer.echo)
+    except ExoappError as e:
+        fail(e)
+        return
+    if as_json:
+        typer.echo(json.dumps(r, indent=2))
+        return
+    f16 = r["figure16"]
+    typer.echo(f"Figure 16: joint 2, lower bound {f16['bound_deg']} deg, sudden changes {f16['steps']}")
+    typer.echo("  run          excursion below bound (deg)   command's (deg)   paper")
+    paper = {
+        "refined": f16["paper"]["refined_excursion_deg"],
+        "unrefined": f16["paper"]["unrefined_excursion_deg"],
+    }
+    for k in ("refined", "unrefined", "saturated"):
+        v = f16[k]
+        p = paper.get(k)
+        typer.echo(
+            f"  {k:<11}  {v['excursion_deg']:27.3f}   {v['command_excursion_deg']:15.3f}   "
+            f"{'' if p is None else f'~{p}'}"
+        )
+    f17 = r["figure17"]
+    typer.echo(f"Figure 17: joint 1, score field {f17['field']}")
+    typer.echo("  run            peak q1 (deg)  target peak  mean score  RMSE outside region (deg)")
+    for k in ("with_score", "without_score"):
+        v = f17[k]
+        typer.echo(
+            f"  {k:<13}  {v['peak_q1_deg']:13.2f}  {v['peak_target_deg']:11.2f}  {v['mean_score']:10.3f}"
+            f"  {v['rmse_outside_region_deg']:25.3f}"
+        )
+    if sessions is not None:
+        for d in (f16, f17):
+            for v in d.values():
+                if isinstance(v, dict) and "session" in v:
+                    typer.echo(f"session: {v['session']}")
+
+
+@eval_app.command("mirroring")
+def mirroring_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    seed: Annotated[int, typer.Option(help="random seed (calibration and session)")] = 0,
+    duration: Annotated[float, typer.Option(help="session length, s")] = 60.0,
+    predictor: Annotated[str, typer.Option(help="auto | forward | diffusion | cnn_lstm | PATH")] = "auto",
+    friction: Annotated[
+        Path | None, typer.Option(help="friction TOML (default: calibrate first, same seed)")
+    ] = None,
+    sessions: Annotated[Path, typer.Option(help="folder for the session")] = Path("sessions"),
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+) -> None:
+    """Figure 18: mirror a UE-ADL trial under the paper's constraints on joints 1, 2 and 4; the
+    tracking of the mirrored intention inside them and the excursions beyond them."""
+    from exoapp.eval.mirroring import run
+
+    try:
+        with session_bars(quiet or as_json) as bar:
+            r = run(
+                seed=seed,
+                duration_s=duration,
+                predictor=predictor,
+                friction=friction,
+                sessions_dir=sessions,
+                progress=bar,
+            )
+    except ExoappError as e:
+        fail(e)
+        return
+    if as_json:
+        typer.echo(json.dumps(r, indent=2))
+        return
+
+    def row(name: str, xs: list[Any]) -> str:
+        return f"  {name:<34}" + "".join("     n/a" if x is None else f"{x:8.3f}" for x in xs)
+
+    typer.echo(f"mirroring {r['scenario']} with {r['predictor']}, {r['status']} ({r['stopped_by']})")
+    typer.echo("  " + " " * 34 + "".join(f"      j{i}" for i in range(1, 6)))
+    typer.echo(row("range low (deg)", r["range_deg"][0]))
+    typer.echo(row("range high (deg)", r["range_deg"][1]))
+    typer.echo(row("RMSE vs mirrored intention (deg)", r["tracking_rmse_deg"]))
+    typer.echo(row("command beyond range, max (deg)", r["max_command_excursion_deg"]))
+    typer.echo(row("arm beyond range, max (deg)", r["max_excursion_deg"]))
+    typer.echo(row("reference held (fraction)", r["held_fraction"]))
+    typer.echo(f"session: {r['session']}")

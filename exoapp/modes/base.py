@@ -74,6 +74,9 @@ class ModeContext:
     # The live anomaly detector (exoapp.detect.live.LiveDetector) when one runs, else None: its
     # ``score`` (s) and ``grad_tau_e`` (∂f/∂τ_e, 5,) feed the refinement QP's s-state (eq. 11).
     detector: Any = None
+    # True while the mode's reference is what the robot follows (safety state OK or CLAMPED), False
+    # once a stop has begun; figures a mode reports should count only the ticks it was in control.
+    in_control: Callable[[], bool] = lambda: True
 
 
 class Mode(ABC):

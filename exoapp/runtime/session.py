@@ -28,7 +28,7 @@ from exoapp.backends.faults import Fault, FaultyBackend
 from exoapp.backends.sim.scenario import Scenario, default_scenario, load_scenario
 from exoapp.config import AppConfig, load_config, to_dict
 from exoapp.control.impedance import FrictionModel, ImpedanceController
-from exoapp.control.safety import Flag, Safety, SafetyLimits
+from exoapp.control.safety import Flag, Safety, SafetyLimits, State
 from exoapp.errors import ExoappError
 from exoapp.modes.base import Mode, ModeContext
 from exoapp.modes.registry import load_mode
@@ -214,6 +214,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 controller=controller,
                 friction=friction,
                 set_controller=loop.set_controller,
+                in_control=lambda: safety.state <= State.CLAMPED,
             )
             mode.enter(ctx)
 

@@ -1,0 +1,334 @@
+"""``mirror``: active mirroring training (the paper's "Active Training Mode", Algorithm 1, eq. 11).
+
+The chain, from the healthy (left) arm to the affected (right) arm the robot is worn on::
+
+    motion capture q_h (left arm's convention, ~100 Hz, delayed)      Sensors.q_h, age_q_h_s
+      -> mirror: q = S·q_h, S = diag(-1, +1, -1, +1, -1)             exoapp.backends.sim.motion.mirror
+      -> history of N_o + 1 samples on the predictor's grid
+      -> predictor: mean q̂_h and std σ̂ over N_p steps (eq. 19)     exoapp.predict
+      -> preemptive tuning against the session range (Algorithm 1)  exoapp.refine.preemptive
+      -> refinement QP (eq. 11), one plan per period                exoapp.refine.planner
+      -> q_d, q̇_d, q̈_d interpolated every tick -> impedance controller (eqs. 43-45)
+
+The mirror map (docs/mirroring.md): joints 2 and 4 (shoulder and elbow flexion) turn about axes
+normal to the sagittal plane and read the same on both arms; joint 1 (ab/adduction) and joints 3
+and 5 (rotations about the segment axes) turn about axes lying in that plane and change sign. No
+offsets: both arms share the zero pose (arm down, elbow straight, palm in). A faster-than-allowed
+movement of the healthy arm is limited, not followed: the plan's velocity and acceleration bounds
+and its braking constraint cap what the robot does.
+
+Faults (docs/mirroring.md): a stream older than ``stale_s`` holds the arm (the plan brakes to rest
+at the current desired position) and logs ``mirror.stream_lost``; the first fresh sample resumes
+(``mirror.stream_back``). A sample that jumps more than ``jump_deg`` from the last is rejected as a
+capture glitch (``mirror.stream_jump``). A predictor that returns NaN or inf stops the session.
+
+Options (``--option key=value``):
+
+* ``predictor``: ``auto`` (default: the diffusion model if its weights load, else forward
+  integration), ``forward``, ``diffusion``, ``cnn_lstm``, or a path to a weights file;
+* ``q_min_deg``, ``q_max_deg``: the session's position constraints, 5 numbers each (``nan``: the
+  default plan range), which may only tighten the robot's range, e.g. the paper's
+  ``q_min_deg=[-40,-10,nan,0,nan]`` ``q_max_deg=[10,80,nan,60,nan]``;
+* ``epsilon``: ε of Algorithm 1 (default ``refinement.epsilon``);
+* ``stale_s`` (default 0.25 s), ``jump_deg`` (default 10°).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exoapp.backends.base import Sensors
+from exoapp.backends.sim.motion import MIRROR_SIGN
+from exoapp.config import TABLE3_Q_MAX_DEG, TABLE3_Q_MIN_DEG
+from exoapp.control.impedance import weighting
+from exoapp.errors import ExoappError, ModeError
+from exoapp.modes.base import Mode, ModeContext, Reference, Worker
+from exoapp.predict.base import Predictor
+from exoapp.predict.forward import ForwardIntegration
+from exoapp.refine.planner import Refiner, check_range, plan_range
+from exoapp.refine.preemptive import preemptive_tune
+
+OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg")
+HISTORY = 64  # stream samples kept (0.64 s at 100 Hz)
+ROBOT_HISTORY_S = 0.5  # robot positions kept to compare with the delayed stream
+INSIDE_MARGIN_DEG = 1.0  # "inside the constraints" for the tracking figure: this far in
+
+
+def load_predictor(choice: str, cfg: Any, log_event: Any) -> Predictor:
+    """The predictor an option names (module docstring)."""
+    pcfg = getattr(cfg, "predictor", None)
+    if choice == "forward":
+        return ForwardIntegration()
+    weights = None
+    if choice in ("auto", "diffusion"):
+        weights = Path(getattr(pcfg, "weights", "weights/predictor.safetensors"))
+    elif choice == "cnn_lstm":
+        weights = Path(getattr(pcfg, "cnn_lstm_weights", "weights/cnn_lstm.safetensors"))
+    else:
+        weights = Path(choice)
+    if choice == "auto" and not weights.is_file():
+        log_event("mirror.predictor", f"no weights at {weights}: forward integration predicts")
+        return ForwardIntegration()
+    try:
+        import torch
+
+        torch.set_num_threads(int(getattr(pcfg, "threads", 1)))
+        if choice == "cnn_lstm" or "cnn_lstm" in weights.name:
+            from exoapp.predict.cnn_lstm import CnnLstmPredictor
+
+            return CnnLstmPredictor.load(weights)  # type: ignore[no-any-return]
+        from exoapp.predict.diffusion import IntentionPredictor
+
+        kw: dict[str, Any] = {}
+        if pcfg is not None:
+            kw = {"samples": pcfg.samples, "ddim_steps": pcfg.ddim_steps, "seed": pcfg.seed}
+        return IntentionPredictor.load(weights, **kw)  # type: ignore[no-any-return]
+    except ImportError as e:
+        raise ModeError(
+            f"mirror: predictor {choice!r} is not available ({e})", hint="use predictor=forward"
+        ) from None
+
+
+def _vec5(name: str, v: Any) -> np.ndarray:
+    vals = v if isinstance(v, (list, tuple)) else None
+    if (
+        vals is None
+        or len(vals) != 5
+        or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in vals)
+    ):
+        raise ModeError(f"mirror: option {name}: expected 5 numbers (nan: the default), got {v!r}")
+    return np.radians(np.array(vals, dtype=float))
+
+
+class MirrorMode(Mode):
+    name = "mirror"
+    summary = "active mirroring: follow the healthy arm's predicted, tuned and refined intention"
+
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        unknown = sorted(set(options) - set(OPTIONS))
+        if unknown:
+            raise ModeError(
+                f"mirror: unknown option(s) {', '.join(unknown)}", hint=f"known: {', '.join(OPTIONS)}"
+            )
+        lo_t, hi_t = np.radians(TABLE3_Q_MIN_DEG), np.radians(TABLE3_Q_MAX_DEG)
+        lo = _vec5("q_min_deg", options["q_min_deg"]) if "q_min_deg" in options else lo_t
+        hi = _vec5("q_max_deg", options["q_max_deg"]) if "q_max_deg" in options else hi_t
+        check_range(lo, hi, lo_t, hi_t, "mirror: q_min_deg/q_max_deg")  # Table 3, before any file
+        for k, lo, hi in (("epsilon", 0.0, 0.5), ("stale_s", 0.0, 5.0), ("jump_deg", 0.0, 90.0)):
+            if k in options:
+                x = options[k]
+                if isinstance(x, bool) or not isinstance(x, (int, float)) or not lo < x <= hi:
+                    raise ModeError(f"mirror: option {k}: expected a number in ({lo}, {hi}], got {x!r}")
+        p = options.get("predictor", "auto")
+        if not isinstance(p, str) or not p:
+            raise ModeError(f"mirror: option predictor: expected a name or a path, got {p!r}")
+
+    def enter(self, ctx: ModeContext) -> None:
+        o = ctx.options
+        self.check_options(o)
+        cfg = ctx.cfg
+        self.cfg = cfg
+        self.dt = ctx.dt_s
+        self.log_event = ctx.log_event
+        self.detector = ctx.detector
+        self.in_control = ctx.in_control
+        lo, hi = plan_range(cfg)
+        lo_r, hi_r = np.radians(cfg.robot.q_min_deg), np.radians(cfg.robot.q_max_deg)
+        if "q_min_deg" in o:
+            v = _vec5("q_min_deg", o["q_min_deg"])
+            lo = np.where(np.isnan(v), lo, v)
+        if "q_max_deg" in o:
+            v = _vec5("q_max_deg", o["q_max_deg"])
+            hi = np.where(np.isnan(v), hi, v)
+        self.q_min, self.q_max = check_range(lo, hi, lo_r, hi_r, "mirror: q_min_deg/q_max_deg")
+        self.eps = float(o.get("epsilon", cfg.refinement.epsilon))
+        self.stale_s = float(o.get("stale_s", 0.25))
+        self.jump = math.radians(float(o.get("jump_deg", 10.0)))
+        self.predictor = load_predictor(str(o.get("predictor", "auto")), cfg, ctx.log_event)
+        self.rate = float(self.predictor.rate_hz)
+        self.n_past = int(self.predictor.n_past)
+        q0 = np.array(ctx.sensors.q, dtype=float)
+        self.refiner = Refiner(cfg, q0, log_event=ctx.log_event, q_min=self.q_min, q_max=self.q_max)
+        self.n_knots = cfg.refinement.horizon
+        self.dt_plan = cfg.refinement.period_s
+        self.K_d = np.asarray(cfg.controller.K_d, dtype=float)
+        # Stream history (tick side writes, worker side reads a consistent copy by count).
+        self.h_t = np.full(HISTORY, -math.inf)
+        self.h_q = np.zeros((HISTORY, 5))
+        self.h_n = 0  # samples ever pushed
+        self.last_tc = -math.inf
+        self._qh = np.zeros(5)
+        # Robot positions at tick resolution for the delayed comparison.
+        self.r_len = max(2, round(ROBOT_HISTORY_S / self.dt))
+        self.r_q = np.zeros((self.r_len, 5))
+        self.r_k = 0
+        self.q_meas = q0.copy()
+        self.q_r_now = q0.copy()
+        # Figures.
+        self.sq_inside = np.zeros(5)
+        self.n_inside = np.zeros(5)
+        self.sq_all = np.zeros(5)
+        self.n_all = 0
+        self.exc_max = np.zeros(5)  # worst robot excursion beyond the session constraints (rad)
+        self.exc_cmd_max = np.zeros(5)  # the same for the commanded q_d
+        self.held = np.zeros(5)
+        self.n_tuned = 0
+        self.jumps = 0
+        self.lost_events = 0
+        self.lost = True  # until the first sample
+        self.started = False
+        self.n_pred = 0
+        self._knots = np.zeros((self.n_knots, 5))
+        self._grid = (np.arange(self.n_past) - (self.n_past - 1)) / self.rate
+        self._pred_t = np.arange(1, int(self.predictor.horizon) + 1) / self.rate
+        ctx.add_worker(Worker("mirror-plan", self.dt_plan, self._plan))
+        if ctx.friction is None:
+            ctx.log_event(
+                "mirror.no_friction",
+                "no friction calibration: joints 3-5 will lag their plan",
+                hint="run `exoapp calibrate friction --out F` and pass --friction F",
+            )
+        ctx.log_event(
+            "mode.mirror",
+            f"predictor {self.predictor.name}, range {np.degrees(self.q_min).round(1).tolist()} .. "
+            f"{np.degrees(self.q_max).round(1).tolist()} deg, eps {self.eps}",
+            predictor=self.predictor.name,
+        )
+
+    # ------------------------------------------------------------------ the worker
+    def _plan(self, t: float) -> None:
+        n = self.h_n
+        fresh = n >= self.n_past and (t - self.last_tc) <= self.stale_s
+        if not fresh:
+            if not self.lost:
+                self.lost = True
+                self.lost_events += 1
+                self.log_event(
+                    "mirror.stream_lost",
+                    f"healthy-arm stream older than {self.stale_s} s: holding the arm",
+                    age_s=t - self.last_tc,
+                )
+            q_hold = np.empty(5)
+            v = np.empty(5)
+            a = np.empty(5)
+            self.refiner.plan.sample(t, q_hold, v, a)
+            self._knots[:] = q_hold
+            self.refiner.replan(t, self._knots)
+            return
+        if self.lost:
+            self.lost = False
+            if self.started:
+                self.log_event("mirror.stream_back", "healthy-arm stream fresh again: mirroring")
+            else:
+                self.started = True
+                self.log_event("mirror.stream_started", "healthy-arm stream received: mirroring")
+        idx = [(n - 1 - k) % HISTORY for k in range(min(n, HISTORY))][::-1]
+        ht, hq = self.h_t[idx], self.h_q[idx]
+        t_last = ht[-1]
+        grid = t_last + self._grid
+        past = np.empty((self.n_past, 5))
+        for j in range(5):
+            past[:, j] = np.interp(grid, ht, hq[:, j])
+        mean, std = self.predictor.predict(past)
+        self.n_pred += 1
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+            raise ExoappError(f"mirror: predictor {self.predictor.name} returned NaN or inf")
+        q_r, held = preemptive_tune(mean, std, self.q_meas, self.q_min, self.q_max, self.eps)
+        self.held += held.sum(axis=0)
+        self.n_tuned += held.shape[0]
+        # The tuned reference lives on the prediction's times t_last + k/rate; the plan's knots at
+        # t + iΔt read it by linear interpolation (the last value past its end).
+        tt = t_last + self._pred_t
+        for j in range(5):
+            self._knots[:, j] = np.interp(t + self.dt_plan * np.arange(1, self.n_knots + 1), tt, q_r[1:, j])
+        self.q_r_now = self._knots[0].copy()
+        s0, grad, w = 0.0, None, 1.0
+        det = self.detector
+        if det is not None:
+            s0 = float(det.score)
+            grad = np.asarray(det.grad_tau_e, dtype=float)
+            w = weighting(s0, self.cfg.controller)
+        self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+
+    # ------------------------------------------------------------------ the tick
+    def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
+        k = self.r_k % self.r_len
+        self.r_q[k] = sensors.q
+        self.r_k += 1
+        self.q_meas[:] = sensors.q
+        age = sensors.age_q_h_s
+        if math.isfinite(age):
+            t_c = t - age
+            if t_c > self.last_tc + 1e-9 and np.all(np.isfinite(sensors.q_h)):
+                self._on_sample(t, t_c, sensors.q_h)
+        self.refiner.sample(t, ref)
+        ref.q_r[:] = self.q_r_now
+        if self.in_control():
+            over = np.maximum(sensors.q - self.q_max, self.q_min - sensors.q)
+            np.maximum(self.exc_max, over, out=self.exc_max)
+            over = np.maximum(ref.q_d - self.q_max, self.q_min - ref.q_d)
+            np.maximum(self.exc_cmd_max, over, out=self.exc_cmd_max)
+
+    def _on_sample(self, t: float, t_c: float, q_h: np.ndarray) -> None:
+        qh = self._qh
+        np.multiply(q_h, MIRROR_SIGN, out=qh)  # into the right arm's convention
+        restart = (t_c - self.last_tc) > self.stale_s
+        if self.h_n and not restart:
+            last = self.h_q[(self.h_n - 1) % HISTORY]
+            if np.max(np.abs(qh - last)) > self.jump:
+                self.jumps += 1
+                if self.jumps <= 10 or self.jumps % 100 == 0:
+                    jump = math.degrees(float(np.max(np.abs(qh - last))))
+                    self.log_event("mirror.stream_jump", f"stream sample jumps {jump:.1f} deg: rejected")
+                self.last_tc = t_c
+                return
+        if restart:
+            self.h_n = 0  # a new start after a loss: old samples do not belong to this motion
+        i = self.h_n % HISTORY
+        self.h_t[i] = t_c
+        self.h_q[i] = qh
+        self.h_n += 1
+        self.last_tc = t_c
+        # Tracking of the mirrored intention: the robot at the capture time against the sample,
+        # while the mode is in control (not during a safety or end-of-session stop).
+        lag = round((t - t_c) / self.dt)
+        if 0 <= lag < min(self.r_k, self.r_len) and self.in_control():
+            q_rob = self.r_q[(self.r_k - 1 - lag) % self.r_len]
+            e2 = (q_rob - qh) ** 2
+            self.sq_all += e2
+            self.n_all += 1
+            m = math.radians(INSIDE_MARGIN_DEG)
+            inside = (qh >= self.q_min + m) & (qh <= self.q_max - m)
+            self.sq_inside += np.where(inside, e2, 0.0)
+            self.n_inside += inside
+
+    def exit(self) -> dict[str, Any]:
+        def rmse(sq: np.ndarray, n: Any) -> list[float | None]:
+            n = np.broadcast_to(np.asarray(n, dtype=float), (5,))
+            return [math.degrees(math.sqrt(s / c)) if c > 0 else None for s, c in zip(sq, n, strict=True)]
+
+        return {
+            "mirror": {
+                "predictor": self.predictor.name,
+                "epsilon": self.eps,
+                "range_deg": [
+                    np.degrees(self.q_min).round(3).tolist(),
+                    np.degrees(self.q_max).round(3).tolist(),
+                ],
+                "tracking_rmse_deg": rmse(self.sq_inside, self.n_inside),
+                "tracking_rmse_all_deg": rmse(self.sq_all, self.n_all),
+                "samples_inside": self.n_inside.astype(int).tolist(),
+                "samples": int(self.n_all),
+                "max_excursion_deg": np.degrees(self.exc_max).round(4).tolist(),
+                "max_command_excursion_deg": np.degrees(self.exc_cmd_max).round(4).tolist(),
+                "held_fraction": (self.held / max(self.n_tuned, 1)).round(4).tolist(),
+                "predictions": self.n_pred,
+                "stream": {"jumps_rejected": self.jumps, "lost_events": self.lost_events},
+                "refinement": self.refiner.summary(),
+            }
+        }
