@@ -361,7 +361,11 @@ def _convert(key: str, f: dataclasses.Field[Any], tp: Any, value: Any, source: s
         if not isinstance(value, (list, tuple)):
             raise ConfigError(key, f"expected a list of numbers, got {value!r}", source=source)
         n = _LENGTHS.get(key.rsplit(".", 1)[-1])
-        if n is not None and len(value) != n:
+        # Fields whose default is empty ("empty: the default ...") accept an empty list.
+        empty_default = (
+            len(value) == 0 and f.default_factory is not dataclasses.MISSING and f.default_factory() == ()
+        )
+        if n is not None and len(value) != n and not empty_default:
             raise ConfigError(key, f"expected {n} values, got {len(value)}", source=source)
         out = []
         for x in value:

@@ -77,6 +77,9 @@ class ModeContext:
     # True while the mode's reference is what the robot follows (safety state OK or CLAMPED), False
     # once a stop has begun; figures a mode reports should count only the ticks it was in control.
     in_control: Callable[[], bool] = lambda: True
+    # True under --realtime (wall clock, workers as threads); False under --fast (sim clock, workers
+    # inline). A mode may move heavy work to a process only in realtime (docs/runtime.md).
+    realtime: bool = False
 
 
 class Mode(ABC):

@@ -215,6 +215,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 friction=friction,
                 set_controller=loop.set_controller,
                 in_control=lambda: safety.state <= State.CLAMPED,
+                realtime=opts.realtime,
             )
             mode.enter(ctx)
 

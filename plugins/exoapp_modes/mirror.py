@@ -30,7 +30,9 @@ Options (``--option key=value``):
   default plan range), which may only tighten the robot's range, e.g. the paper's
   ``q_min_deg=[-40,-10,nan,0,nan]`` ``q_max_deg=[10,80,nan,60,nan]``;
 * ``epsilon``: ε of Algorithm 1 (default ``refinement.epsilon``);
-* ``stale_s`` (default 0.25 s), ``jump_deg`` (default 10°).
+* ``stale_s`` (default 0.25 s), ``jump_deg`` (default 10°);
+* ``planner``: ``auto`` (default: a worker process under ``--realtime``, inline under ``--fast``),
+  ``process`` or ``thread`` (docs/runtime.md measures why a thread is not the default).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ import numpy as np
 
 from exoapp.backends.base import Sensors
 from exoapp.backends.sim.motion import MIRROR_SIGN
-from exoapp.config import TABLE3_Q_MAX_DEG, TABLE3_Q_MIN_DEG
+from exoapp.config import TABLE3_Q_MAX_DEG, TABLE3_Q_MIN_DEG, AppConfig
 from exoapp.control.impedance import weighting
 from exoapp.errors import ExoappError, ModeError
 from exoapp.modes.base import Mode, ModeContext, Reference, Worker
@@ -51,8 +53,9 @@ from exoapp.predict.base import Predictor
 from exoapp.predict.forward import ForwardIntegration
 from exoapp.refine.planner import Refiner, check_range, plan_range
 from exoapp.refine.preemptive import preemptive_tune
+from exoapp.refine.qp import Plan, hold_plan
 
-OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg")
+OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg", "planner")
 HISTORY = 64  # stream samples kept (0.64 s at 100 Hz)
 ROBOT_HISTORY_S = 0.5  # robot positions kept to compare with the delayed stream
 INSIDE_MARGIN_DEG = 1.0  # "inside the constraints" for the tracking figure: this far in
@@ -104,6 +107,145 @@ def _vec5(name: str, v: Any) -> np.ndarray:
     return np.radians(np.array(vals, dtype=float))
 
 
+class MirrorPlanner:
+    """Steps 3-6 of the chain: history -> prediction -> Algorithm 1 -> the QP. Runs inline (``--fast``,
+    or a ``planner=thread`` option) or in a worker process (``--realtime``: ``worker_factory``)."""
+
+    def __init__(self, cfg: AppConfig, o: dict[str, Any], q0: np.ndarray, log_event: Any) -> None:
+        self.cfg = cfg
+        self.log_event = log_event
+        self.q_min = np.asarray(o["q_min"], dtype=float)
+        self.q_max = np.asarray(o["q_max"], dtype=float)
+        self.eps = float(o["epsilon"])
+        self.stale_s = float(o["stale_s"])
+        self.predictor = load_predictor(str(o["predictor"]), cfg, log_event)
+        self.rate = float(self.predictor.rate_hz)
+        self.n_past = int(self.predictor.n_past)
+        self.refiner = Refiner(cfg, q0, log_event=log_event, q_min=self.q_min, q_max=self.q_max)
+        self.n_knots = cfg.refinement.horizon
+        self.dt_plan = cfg.refinement.period_s
+        self.held = np.zeros(5)
+        self.n_tuned = 0
+        self.lost_events = 0
+        self.lost = True  # until the first sample
+        self.started = False
+        self.n_pred = 0
+        self.q_r_now = np.asarray(q0, dtype=float).copy()
+        self._knots = np.zeros((self.n_knots, 5))
+        self._grid = (np.arange(self.n_past) - (self.n_past - 1)) / self.rate
+        self._pred_t = np.arange(1, int(self.predictor.horizon) + 1) / self.rate
+        self._plan_t = self.dt_plan * np.arange(1, self.n_knots + 1)
+
+    def plan(
+        self,
+        t: float,
+        h_t: np.ndarray,
+        h_q: np.ndarray,
+        n: int,
+        last_tc: float,
+        q_meas: np.ndarray,
+        s0: float = 0.0,
+        grad: np.ndarray | None = None,
+    ) -> Plan:
+        fresh = n >= self.n_past and (t - last_tc) <= self.stale_s
+        if not fresh:
+            if not self.lost:
+                self.lost = True
+                self.lost_events += 1
+                self.log_event(
+                    "mirror.stream_lost",
+                    f"healthy-arm stream older than {self.stale_s} s: holding the arm",
+                    age_s=t - last_tc,
+                )
+            q_hold, v, a = np.empty(5), np.empty(5), np.empty(5)
+            self.refiner.plan.sample(t, q_hold, v, a)
+            self._knots[:] = q_hold
+            return self.refiner.replan(t, self._knots)
+        if self.lost:
+            self.lost = False
+            if self.started:
+                self.log_event("mirror.stream_back", "healthy-arm stream fresh again: mirroring")
+            else:
+                self.started = True
+                self.log_event("mirror.stream_started", "healthy-arm stream received: mirroring")
+        idx = [(n - 1 - k) % HISTORY for k in range(min(n, HISTORY))][::-1]
+        ht, hq = h_t[idx], h_q[idx]
+        t_last = ht[-1]
+        grid = t_last + self._grid
+        past = np.empty((self.n_past, 5))
+        for j in range(5):
+            past[:, j] = np.interp(grid, ht, hq[:, j])
+        mean, std = self.predictor.predict(past)
+        self.n_pred += 1
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+            raise ExoappError(f"mirror: predictor {self.predictor.name} returned NaN or inf")
+        q_r, held = preemptive_tune(mean, std, q_meas, self.q_min, self.q_max, self.eps)
+        self.held += held.sum(axis=0)
+        self.n_tuned += held.shape[0]
+        # The tuned reference lives on the prediction's times t_last + k/rate; the plan's knots at
+        # t + iΔt read it by linear interpolation (the last value past its end).
+        tt = t_last + self._pred_t
+        for j in range(5):
+            self._knots[:, j] = np.interp(t + self._plan_t, tt, q_r[1:, j])
+        self.q_r_now = self._knots[0].copy()
+        w = 1.0
+        if grad is not None:
+            w = weighting(s0, self.cfg.controller)
+        return self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "predictor": self.predictor.name,
+            "held_fraction": (self.held / max(self.n_tuned, 1)).round(4).tolist(),
+            "predictions": self.n_pred,
+            "lost_events": self.lost_events,
+            "refinement": self.refiner.summary(),
+        }
+
+    # ---- the worker-process side (exoapp.runtime.worker_proc calls step() every period)
+    def step(self, inbox: dict[str, np.ndarray], out: dict[str, np.ndarray]) -> None:
+        grad = inbox["grad"] if inbox["has_score"][0] > 0 else None
+        p = self.plan(
+            float(inbox["t"][0]),
+            inbox["h_t"],
+            inbox["h_q"],
+            int(inbox["h_n"][0]),
+            float(inbox["last_tc"][0]),
+            inbox["q_meas"],
+            float(inbox["s0"][0]),
+            grad,
+        )
+        out["t0"][0] = p.t0
+        out["q"][...] = p.q
+        out["v"][...] = p.v
+        out["u"][...] = p.u
+        out["q_r_now"][...] = self.q_r_now
+        out["n"][0] += 1
+
+    def final(self) -> dict[str, Any]:
+        return self.stats()
+
+
+def worker_factory(config: dict[str, Any], log_event: Any) -> MirrorPlanner:
+    """Builds the planner in the worker process (exoapp.runtime.worker_proc)."""
+    from exoapp.config import from_dict
+
+    cfg = from_dict(AppConfig, config["cfg"])
+    return MirrorPlanner(cfg, config["options"], np.asarray(config["q0"]), log_event)
+
+
+def _mailboxes(n_knots: int) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]]]:
+    inbox = {
+        "t": (1,), "h_t": (HISTORY,), "h_q": (HISTORY, 5), "h_n": (1,), "last_tc": (1,),
+        "q_meas": (5,), "s0": (1,), "grad": (5,), "has_score": (1,),
+    }  # fmt: skip
+    outbox = {
+        "t0": (1,), "q": (n_knots + 1, 5), "v": (n_knots + 1, 5), "u": (n_knots, 5),
+        "q_r_now": (5,), "n": (1,),
+    }  # fmt: skip
+    return inbox, outbox
+
+
 class MirrorMode(Mode):
     name = "mirror"
     summary = "active mirroring: follow the healthy arm's predicted, tuned and refined intention"
@@ -124,6 +266,8 @@ class MirrorMode(Mode):
                 x = options[k]
                 if isinstance(x, bool) or not isinstance(x, (int, float)) or not lo < x <= hi:
                     raise ModeError(f"mirror: option {k}: expected a number in ({lo}, {hi}], got {x!r}")
+        if options.get("planner", "auto") not in ("auto", "process", "thread"):
+            raise ModeError(f"mirror: option planner: auto, process or thread, got {options['planner']!r}")
         p = options.get("predictor", "auto")
         if not isinstance(p, str) or not p:
             raise ModeError(f"mirror: option predictor: expected a name or a path, got {p!r}")
@@ -149,21 +293,10 @@ class MirrorMode(Mode):
         self.eps = float(o.get("epsilon", cfg.refinement.epsilon))
         self.stale_s = float(o.get("stale_s", 0.25))
         self.jump = math.radians(float(o.get("jump_deg", 10.0)))
-        self.predictor = load_predictor(str(o.get("predictor", "auto")), cfg, ctx.log_event)
-        self.rate = float(self.predictor.rate_hz)
-        self.n_past = int(self.predictor.n_past)
+        self.predictor_choice = str(o.get("predictor", "auto"))
         q0 = np.array(ctx.sensors.q, dtype=float)
-        self.refiner = Refiner(cfg, q0, log_event=ctx.log_event, q_min=self.q_min, q_max=self.q_max)
         self.n_knots = cfg.refinement.horizon
         self.dt_plan = cfg.refinement.period_s
-        self.K_d = np.asarray(cfg.controller.K_d, dtype=float)
-        # Stream history (tick side writes, worker side reads a consistent copy by count).
-        self.h_t = np.full(HISTORY, -math.inf)
-        self.h_q = np.zeros((HISTORY, 5))
-        self.h_n = 0  # samples ever pushed
-        self.last_tc = -math.inf
-        self._qh = np.zeros(5)
-        # Robot positions at tick resolution for the delayed comparison.
         self.r_len = max(2, round(ROBOT_HISTORY_S / self.dt))
         self.r_q = np.zeros((self.r_len, 5))
         self.r_k = 0
@@ -176,17 +309,52 @@ class MirrorMode(Mode):
         self.n_all = 0
         self.exc_max = np.zeros(5)  # worst robot excursion beyond the session constraints (rad)
         self.exc_cmd_max = np.zeros(5)  # the same for the commanded q_d
-        self.held = np.zeros(5)
-        self.n_tuned = 0
         self.jumps = 0
-        self.lost_events = 0
-        self.lost = True  # until the first sample
-        self.started = False
-        self.n_pred = 0
-        self._knots = np.zeros((self.n_knots, 5))
-        self._grid = (np.arange(self.n_past) - (self.n_past - 1)) / self.rate
-        self._pred_t = np.arange(1, int(self.predictor.horizon) + 1) / self.rate
-        ctx.add_worker(Worker("mirror-plan", self.dt_plan, self._plan))
+        self._qh = np.zeros(5)
+        how = str(o.get("planner", "auto"))
+        self.in_process = how == "process" or (how == "auto" and ctx.realtime)
+        popts = {
+            "q_min": self.q_min.tolist(),
+            "q_max": self.q_max.tolist(),
+            "epsilon": self.eps,
+            "stale_s": self.stale_s,
+            "predictor": self.predictor_choice,
+        }
+        if self.in_process:
+            from exoapp.config import to_dict
+            from exoapp.runtime.worker_proc import ProcessWorker
+
+            inbox, outbox = _mailboxes(self.n_knots)
+            self.proc = ProcessWorker(
+                "mirror-plan",
+                "exoapp_modes.mirror:worker_factory",
+                {"cfg": to_dict(cfg), "options": popts, "q0": q0.tolist()},
+                inbox,
+                outbox,
+                self.dt_plan,
+                ctx.log_event,
+            )
+            f = self.proc.inbox.fields
+            self.h_t, self.h_q = f["h_t"], f["h_q"]  # the history lives in the inbox
+            self._in = f
+            self._out = self.proc.outbox.empty_like()
+            self._out_seq = -1
+            self._out_n = 0.0
+            self._last_plan_t = 0.0
+            self.a_max = np.asarray(cfg.refinement.qdd_max_rad_s2, dtype=float)
+            self.plan: Plan = hold_plan(0.0, q0, self.a_max, cfg.refinement)
+            self.planner: MirrorPlanner | None = None
+            predictor_name = "in worker process"
+        else:
+            self.proc = None
+            self.planner = MirrorPlanner(cfg, popts, q0, ctx.log_event)
+            self.h_t = np.full(HISTORY, -math.inf)
+            self.h_q = np.zeros((HISTORY, 5))
+            ctx.add_worker(Worker("mirror-plan", self.dt_plan, self._plan_inline))
+            predictor_name = self.planner.predictor.name
+        self.h_t[:] = -math.inf
+        self.h_n = 0  # samples ever pushed
+        self.last_tc = -math.inf
         if ctx.friction is None:
             ctx.log_event(
                 "mirror.no_friction",
@@ -195,65 +363,21 @@ class MirrorMode(Mode):
             )
         ctx.log_event(
             "mode.mirror",
-            f"predictor {self.predictor.name}, range {np.degrees(self.q_min).round(1).tolist()} .. "
-            f"{np.degrees(self.q_max).round(1).tolist()} deg, eps {self.eps}",
-            predictor=self.predictor.name,
+            f"predictor {predictor_name}, range {np.degrees(self.q_min).round(1).tolist()} .. "
+            f"{np.degrees(self.q_max).round(1).tolist()} deg, eps {self.eps}, "
+            f"planner {'process' if self.in_process else 'inline/thread'}",
         )
 
-    # ------------------------------------------------------------------ the worker
-    def _plan(self, t: float) -> None:
-        n = self.h_n
-        fresh = n >= self.n_past and (t - self.last_tc) <= self.stale_s
-        if not fresh:
-            if not self.lost:
-                self.lost = True
-                self.lost_events += 1
-                self.log_event(
-                    "mirror.stream_lost",
-                    f"healthy-arm stream older than {self.stale_s} s: holding the arm",
-                    age_s=t - self.last_tc,
-                )
-            q_hold = np.empty(5)
-            v = np.empty(5)
-            a = np.empty(5)
-            self.refiner.plan.sample(t, q_hold, v, a)
-            self._knots[:] = q_hold
-            self.refiner.replan(t, self._knots)
-            return
-        if self.lost:
-            self.lost = False
-            if self.started:
-                self.log_event("mirror.stream_back", "healthy-arm stream fresh again: mirroring")
-            else:
-                self.started = True
-                self.log_event("mirror.stream_started", "healthy-arm stream received: mirroring")
-        idx = [(n - 1 - k) % HISTORY for k in range(min(n, HISTORY))][::-1]
-        ht, hq = self.h_t[idx], self.h_q[idx]
-        t_last = ht[-1]
-        grid = t_last + self._grid
-        past = np.empty((self.n_past, 5))
-        for j in range(5):
-            past[:, j] = np.interp(grid, ht, hq[:, j])
-        mean, std = self.predictor.predict(past)
-        self.n_pred += 1
-        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
-            raise ExoappError(f"mirror: predictor {self.predictor.name} returned NaN or inf")
-        q_r, held = preemptive_tune(mean, std, self.q_meas, self.q_min, self.q_max, self.eps)
-        self.held += held.sum(axis=0)
-        self.n_tuned += held.shape[0]
-        # The tuned reference lives on the prediction's times t_last + k/rate; the plan's knots at
-        # t + iΔt read it by linear interpolation (the last value past its end).
-        tt = t_last + self._pred_t
-        for j in range(5):
-            self._knots[:, j] = np.interp(t + self.dt_plan * np.arange(1, self.n_knots + 1), tt, q_r[1:, j])
-        self.q_r_now = self._knots[0].copy()
-        s0, grad, w = 0.0, None, 1.0
+    # ------------------------------------------------------------------ the inline worker
+    def _plan_inline(self, t: float) -> None:
+        assert self.planner is not None
+        s0, grad = 0.0, None
         det = self.detector
         if det is not None:
             s0 = float(det.score)
             grad = np.asarray(det.grad_tau_e, dtype=float)
-            w = weighting(s0, self.cfg.controller)
-        self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+        self.planner.plan(t, self.h_t, self.h_q, self.h_n, self.last_tc, self.q_meas, s0, grad)
+        self.q_r_now = self.planner.q_r_now
 
     # ------------------------------------------------------------------ the tick
     def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
@@ -261,18 +385,55 @@ class MirrorMode(Mode):
         self.r_q[k] = sensors.q
         self.r_k += 1
         self.q_meas[:] = sensors.q
+        if self.proc is not None:
+            self.proc.inbox.begin()  # the worker process reads a consistent copy (seqlock)
         age = sensors.age_q_h_s
         if math.isfinite(age):
             t_c = t - age
             if t_c > self.last_tc + 1e-9 and np.all(np.isfinite(sensors.q_h)):
                 self._on_sample(t, t_c, sensors.q_h)
-        self.refiner.sample(t, ref)
+        if self.proc is not None:
+            self._exchange(t)
+            self.plan.sample(t, ref.q_d, ref.qd_d, ref.qdd_d)
+        else:
+            assert self.planner is not None
+            self.planner.refiner.sample(t, ref)
         ref.q_r[:] = self.q_r_now
         if self.in_control():
             over = np.maximum(sensors.q - self.q_max, self.q_min - sensors.q)
             np.maximum(self.exc_max, over, out=self.exc_max)
             over = np.maximum(ref.q_d - self.q_max, self.q_min - ref.q_d)
             np.maximum(self.exc_cmd_max, over, out=self.exc_cmd_max)
+
+    def _exchange(self, t: float) -> None:
+        """Process planner: finish this tick's inbox write, take a new plan if there is one."""
+        f = self._in
+        f["t"][0] = t
+        f["q_meas"][...] = self.q_meas
+        f["h_n"][0] = self.h_n
+        f["last_tc"][0] = self.last_tc
+        det = self.detector
+        if det is not None:
+            f["s0"][0] = det.score
+            f["grad"][...] = det.grad_tau_e
+            f["has_score"][0] = 1.0
+        self.proc.inbox.end()  # type: ignore[union-attr]
+        got = self.proc.outbox.read_into(self._out, self._out_seq)  # type: ignore[union-attr]
+        if got is not None:
+            self._out_seq = got
+            o = self._out
+            if o["n"][0] != self._out_n:
+                self._out_n = float(o["n"][0])
+                self.plan = Plan(
+                    float(o["t0"][0]), self.dt_plan, o["q"].copy(), o["v"].copy(), o["u"].copy(),
+                    np.zeros(self.n_knots + 1), self.a_max,
+                )  # fmt: skip
+                self.q_r_now = o["q_r_now"].copy()
+                self._last_plan_t = t
+        if t - self._last_plan_t > 0.25 and self.r_k % 50 == 0:
+            # Past its last knot the plan already brakes; a planner this late is gone: stop.
+            why = self.proc.error or "no plan for 0.25 s"  # type: ignore[union-attr]
+            raise ExoappError(f"mirror: the planner process stopped ({why})")
 
     def _on_sample(self, t: float, t_c: float, q_h: np.ndarray) -> None:
         qh = self._qh
@@ -312,9 +473,15 @@ class MirrorMode(Mode):
             n = np.broadcast_to(np.asarray(n, dtype=float), (5,))
             return [math.degrees(math.sqrt(s / c)) if c > 0 else None for s, c in zip(sq, n, strict=True)]
 
+        if self.proc is not None:
+            stats = self.proc.close() or {}
+        else:
+            assert self.planner is not None
+            stats = self.planner.stats()
         return {
             "mirror": {
-                "predictor": self.predictor.name,
+                "predictor": stats.get("predictor"),
+                "planner": "process" if self.in_process else "inline/thread",
                 "epsilon": self.eps,
                 "range_deg": [
                     np.degrees(self.q_min).round(3).tolist(),
@@ -326,9 +493,9 @@ class MirrorMode(Mode):
                 "samples": int(self.n_all),
                 "max_excursion_deg": np.degrees(self.exc_max).round(4).tolist(),
                 "max_command_excursion_deg": np.degrees(self.exc_cmd_max).round(4).tolist(),
-                "held_fraction": (self.held / max(self.n_tuned, 1)).round(4).tolist(),
-                "predictions": self.n_pred,
-                "stream": {"jumps_rejected": self.jumps, "lost_events": self.lost_events},
-                "refinement": self.refiner.summary(),
+                "held_fraction": stats.get("held_fraction"),
+                "predictions": stats.get("predictions"),
+                "stream": {"jumps_rejected": self.jumps, "lost_events": stats.get("lost_events")},
+                "refinement": stats.get("refinement"),
             }
         }

@@ -1,0 +1,101 @@
+"""The worker process and its shared-memory mailboxes (exoapp/runtime/worker_proc.py), and the
+mirroring planner running in one under --realtime."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exoapp.errors import ExoappError
+from exoapp.runtime.session import RunOptions, run_session
+from exoapp.runtime.worker_proc import Mailbox, ProcessWorker
+from exoapp.sessions import readers
+
+
+def test_a_read_during_a_write_is_dropped_not_torn() -> None:
+    box = Mailbox({"a": (3,), "b": (2, 2)})
+    peer = Mailbox(box.spec, name=box.name)  # the other side, attached by name
+    dest = peer.empty_like()
+    f = box.begin()
+    f["a"][:] = [1.0, 2.0, 3.0]
+    assert peer.read_into(dest) is None  # a write is in progress
+    f["b"][:] = 7.0
+    box.end()
+    seq = peer.read_into(dest)
+    assert seq is not None
+    np.testing.assert_array_equal(dest["a"], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(dest["b"], np.full((2, 2), 7.0))
+    assert peer.read_into(dest, seq) is None  # nothing new
+    peer.close()
+    box.close()
+
+
+def test_a_worker_process_answers_and_reports_its_errors() -> None:
+    events: list[str] = []
+    w = ProcessWorker(
+        "echo",
+        "exoapp.runtime.worker_proc:echo",
+        {"fail_after": 40},
+        {"x": (3,)},
+        {"y": (3,), "n": (1,)},
+        0.005,
+        lambda kind, msg, **kw: events.append(kind),
+    )
+    try:
+        f = w.inbox.begin()
+        f["x"][:] = [1.0, -2.0, 0.5]
+        w.inbox.end()
+        out = w.outbox.empty_like()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10.0:
+            if w.outbox.read_into(out) is not None and out["n"][0] > 3:
+                break
+            time.sleep(0.01)
+        np.testing.assert_array_equal(out["y"], [2.0, -4.0, 1.0])
+        t0 = time.monotonic()
+        while w.error is None and time.monotonic() - t0 < 10.0:
+            time.sleep(0.02)
+        assert w.error is not None and "asked to fail at step 40" in w.error
+        assert not w.alive()
+    finally:
+        final = w.close()
+    assert final == {"steps": 40}
+    assert "echo.started" in events and "echo.failed" in events
+
+
+def test_a_worker_that_cannot_start_says_why() -> None:
+    with pytest.raises(ExoappError, match="could not start: ModuleNotFoundError"):
+        ProcessWorker(
+            "x", "exoapp.no_such_module:f", {}, {"x": (1,)}, {"y": (1,)}, 0.01, lambda *a, **k: None
+        )
+
+
+def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
+    sc = tmp_path / "s.toml"
+    sc.write_text(
+        'name = "rt-mirror"\n[patient]\nkind = "none"\n[motion]\nkind = "sinusoid"\n'
+        "centre_deg = [-20.0, 40.0, 0.0, 50.0, 0.0]\namplitude_deg = [0.0, 15.0, 0.0, 15.0, 0.0]\n"
+        "period_s = [8.0, 4.0, 8.0, 4.0, 8.0]\nramp_s = 0.5\n"
+    )
+    path = run_session(
+        RunOptions(
+            mode="mirror",
+            scenario=sc,
+            duration_s=4.0,
+            realtime=True,
+            sessions_dir=tmp_path / "s",
+            mode_options={"predictor": "forward"},
+        )
+    )
+    s = readers.read_summary(path)
+    assert s["stopped_by"] == "end of session", s.get("safety_events")
+    m = s["mode_summary"]["mirror"]
+    assert m["planner"] == "process"
+    assert m["refinement"]["plans"] >= 200 and m["refinement"]["failed"] == 0  # ~100 plans a second
+    # Joint 2 is a direct drive (no friction calibration needed here): it follows its intention.
+    assert m["tracking_rmse_deg"][1] < 3.0
+    sig = readers.signals_numpy(path, ["t", "qd_d_2"])
+    assert np.abs(sig["qd_d_2"][(sig["t"] > 1.0) & (sig["t"] < 2.5)]).max() > 0.05  # it moved
