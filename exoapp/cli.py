@@ -172,6 +172,32 @@ def bench(
 
 
 @app.command()
+def faults(
+    as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False,
+    write: Annotated[
+        Path | None, typer.Option(help="write the Markdown table here (docs/faults.md)")
+    ] = None,
+    only: Annotated[list[str] | None, typer.Option(help="run only this case (repeatable)")] = None,
+) -> None:
+    """Run the fault-injection suite: every fault on a real session; time to a safe state, worst
+    range excursion, files complete (exoapp/reliability.py)."""
+    from exoapp.reliability import markdown, run_all
+
+    results = run_all(only=only, progress=lambda m: typer.echo(f"faults: {m}", err=True))
+    cmd = "exoapp faults --write docs/faults.md"
+    if write is not None:
+        from exoapp.sessions.atomic import atomic_write_bytes
+
+        atomic_write_bytes(write, markdown(results, cmd).encode("utf-8"))
+    if as_json:
+        typer.echo(json.dumps(results, indent=2, default=str))
+    else:
+        typer.echo(markdown(results, cmd))
+    if any(r.get("passed") is False for r in results):
+        raise typer.Exit(1)
+
+
+@app.command()
 def modes() -> None:
     """List the training modes found through the `exoapp.modes` entry points."""
     from exoapp.modes.registry import discover

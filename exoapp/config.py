@@ -61,6 +61,9 @@ class LoopConfig:
     switch_interval_s: float = param(
         2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)", lo=1e-5, hi=5e-3
     )
+    overrun_burst: int = param(
+        20, "-", "missed deadlines in a row (late by over half a period) that stop the robot", lo=2, hi=1000
+    )
 
 
 @dataclass(frozen=True)
@@ -203,6 +206,13 @@ class SafetyConfig:
         lo=0.1,
         hi=30,
     )
+    frozen_deg: float = param(
+        1.0,
+        "deg",
+        "position and integrated velocity this far apart over 50 ms stop the robot (frozen encoder)",
+        lo=0.1,
+        hi=10.0,
+    )
     ramp_s: float = param(0.25, "s", "blend from the active command into the compliant hold", lo=0.01, hi=5)
     hold_damping_Nms_rad: float = param(3.0, "N·m·s/rad", "damping of the compliant hold", lo=0, hi=30)
     release_s: float = param(1.0, "s", "the hold's torque ramps to zero over this at the end", lo=0.01, hi=10)
@@ -215,7 +225,7 @@ class RefinementConfig:
     enabled: bool = param(True, "-", "refine references with the QP (off: the reference is the command)")
     period_s: float = param(0.01, "s", "planning period Δt (one QP per period)", lo=1e-3, hi=0.1)
     horizon: int = param(7, "-", "prediction horizon N_p in planning steps", lo=1, hi=50)
-    q_weight: tuple[float, ...] = param((1e3,) * 5, "1/rad²", "Q: weight of ‖q_d − q_r‖², joints 1-5", lo=0)
+    q_weight: tuple[float, ...] = param((1e3,) * 5, "1/rad²", "Q: weight of ‖q_d - q_r‖², joints 1-5", lo=0)
     r_weight: tuple[float, ...] = param(
         (1e-3,) * 5, "s⁴/rad²", "R: weight of ‖u_d‖² (desired acceleration)", lo=0, lo_open=True
     )

@@ -18,7 +18,16 @@ import numpy as np
 from exoapp.backends.base import Backend, Command, Sensors
 
 FaultKind = Literal[
-    "stale", "nan", "jump", "estop_input", "device_fault", "tau_e_offset", "q_offset", "q_h_jump", "q_h_nan"
+    "stale",
+    "frozen",
+    "nan",
+    "jump",
+    "estop_input",
+    "device_fault",
+    "tau_e_offset",
+    "q_offset",
+    "q_h_jump",
+    "q_h_nan",
 ]
 
 
@@ -81,6 +90,8 @@ class FaultyBackend:
                 if j >= 2:
                     o.theta[j - 2], o.thetad[j - 2] = first.theta[j - 2], first.thetad[j - 2]
                     o.age_theta_s[j - 2] = t - first.t_s
+            elif f.kind == "frozen":  # the value sticks but keeps arriving: its age stays fresh
+                o.q[j] = self._frozen[k].q[j]
             elif f.kind == "nan":
                 o.q[j] = np.nan
             elif f.kind in {"jump", "q_offset"}:

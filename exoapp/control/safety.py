@@ -52,6 +52,7 @@ class Flag(enum.IntFlag):
     MODE_FAULT = 1024  # the mode or a worker failed
     BACKEND_FAULT = 2048
     IMPLAUSIBLE = 4096  # a reading jumped further in one tick than the joint can move
+    OVERRUN = 8192  # the control task missed its deadlines several ticks in a row
 
 
 STOP_FLAGS = (
@@ -65,6 +66,7 @@ STOP_FLAGS = (
     | Flag.IMPLAUSIBLE
     | Flag.MODE_FAULT
     | Flag.BACKEND_FAULT
+    | Flag.OVERRUN
 )
 
 
@@ -89,6 +91,7 @@ class SafetyLimits:
     rom_tolerance: float = math.radians(3.0)  # rad beyond the limit before stopping
     stale_s: float = 0.01  # a sensor older than this stops the robot
     jump: float = math.radians(3.0)  # rad in one tick: implausible
+    frozen: float = math.radians(1.0)  # rad: position and integrated velocity apart over a window
     ramp_s: float = 0.25  # blend from the active command into the compliant hold
     hold_damping: float = 3.0  # N·m·s/rad, compliant hold
     release_s: float = 1.0  # hold torque ramps to zero over this at session end
@@ -109,6 +112,7 @@ class SafetyLimits:
             rom_tolerance=math.radians(sc.rom_tolerance_deg),
             stale_s=sc.stale_s,
             jump=math.radians(sc.jump_deg),
+            frozen=math.radians(sc.frozen_deg),
             ramp_s=sc.ramp_s,
             hold_damping=sc.hold_damping_Nms_rad,
             release_s=sc.release_s,
@@ -131,6 +135,10 @@ class Safety:
         self._latched = 0  # flags raised since the start: each is an event once
         self.stop_reason = ""
         self._alpha = 1.0  # weight of the active command while stopping
+        self._qd_int = np.zeros(5)  # Σ q̇ over the frozen-sensor window
+        self._frozen_ref = np.zeros(5)
+        self._frozen_ref_ok = False
+        self._frozen_k = 0
         self._release = 1.0
         self._releasing = False
         self._hold = np.zeros(5)
@@ -254,6 +262,30 @@ class Safety:
             self._q_prev[:] = q
             self._q_prev_l = q_i
             self._have_prev = True
+            # A frozen reading (fresh age, value stuck) shows as a position that does not follow
+            # the integrated velocity: compare both over a window of FROZEN_WINDOW ticks.
+            acc = self._qd_int
+            acc += qd
+            self._frozen_k += 1
+            if self._frozen_k >= FROZEN_WINDOW:
+                if self._frozen_ref_ok:
+                    np.multiply(acc, self.dt, out=acc)
+                    np.subtract(q, self._frozen_ref, out=tmp)
+                    tmp -= acc
+                    np.abs(tmp, out=tmp)
+                    if float(_max(tmp)) > lim.frozen:
+                        j = int(np.argmax(tmp))
+                        flags |= F_IMPLAUSIBLE
+                        self.request_stop(
+                            f"joint {j + 1} position does not follow its velocity: "
+                            f"{math.degrees(tmp[j]):.1f} deg apart over {FROZEN_WINDOW} ticks "
+                            "(a frozen or slipping encoder)",
+                            Flag.IMPLAUSIBLE,
+                        )
+                self._frozen_ref[:] = q
+                self._frozen_ref_ok = True
+                acc[:] = 0.0
+                self._frozen_k = 0
             # max(|q̇| - q̇_max) > 0, max(|τ_e| - τ_e_max) > 0
             if max(map(_sub, map(abs, qd.tolist()), self._qd_max_l)) > 0.0:
                 j = int(np.argmax(np.abs(qd) - lim.qd_max))
@@ -365,6 +397,9 @@ class Safety:
         cmd.mode = _TORQUE
         self._flags = flags | self._stop_flags
         return cmd
+
+
+FROZEN_WINDOW = 50  # ticks (50 ms at 1 kHz) over which q must follow the integrated q̇
 
 
 # Plain-int copies of the flags for the hot path (IntFlag arithmetic costs microseconds).

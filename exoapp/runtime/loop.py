@@ -100,7 +100,11 @@ class ControlLoop:
         self._truth = backend.truth()
         self._estop_sent = False
         self.rt_priority = 0  # SCHED_FIFO priority of the control thread in realtime (0: normal)
+        self.overrun_burst = 20  # missed deadlines in a row that stop the robot (loop.overrun_burst)
         self._threads: list[threading.Thread] = []
+        # The live anomaly detector (exoapp.detect.live.LiveDetector), set by run_session when
+        # cfg.detector.enabled; its push() runs in the tick, its scoring in a worker (issue 7).
+        self.detector: Any = None
 
     # ---------------------------------------------------------------- workers
     def add_worker(self, w: Worker) -> None:
@@ -167,9 +171,11 @@ class ControlLoop:
         perf = time.perf_counter
         row = rec.row
         safety, stats, ring = self.safety, self.stats, self.ring
+        detector = self.detector
         t0 = clock.now()
         k = 0
         half = 0.5 * dt
+        burst = 0  # deadlines missed in a row
         try:
             while k < n_total:
                 deadline = t0 + k * dt
@@ -193,12 +199,16 @@ class ControlLoop:
                                 self._worker_failed(w, e)
                                 next_due[i] = n_total + 1
                 s = self.backend.read()
+                if detector is not None:
+                    detector.push(s)  # detector: copy the 21 channels into its ring
                 try:
                     self.mode.step(t, s, ref)
                 except Exception as e:  # the mode is a plugin: its failure stops the robot safely
                     from exoapp.control.safety import Flag
 
                     self.safety.request_stop(f"mode step failed: {type(e).__name__}: {e}", Flag.MODE_FAULT)
+                if detector is not None:
+                    ref.anomaly_score = detector.score  # detector: s drives w(s), eq. (40)
                 u = self.ctrl.step(
                     s.q, s.qd, s.thetad, s.tau_e, ref.q_d, ref.qd_d, ref.qdd_d, ref.anomaly_score
                 )
@@ -222,6 +232,17 @@ class ControlLoop:
                 row[_I_FLAGS] = safety.flag_bits
                 if overrun:
                     stats.missed += 1
+                    burst += 1
+                    if burst == 1 and stats.missed <= 20:  # every miss counts; the first 20 are events
+                        self.events("loop.overrun", f"tick {k} late by {late * 1e3:.2f} ms", late_s=late)
+                    if burst == self.overrun_burst:
+                        from exoapp.control.safety import Flag
+
+                        self.safety.request_stop(
+                            f"control task missed {burst} deadlines in a row", Flag.OVERRUN
+                        )
+                else:
+                    burst = 0
                 stats.late_max_s = max(stats.late_max_s, late)
                 row[_I_TICK_S] = perf() - w0
                 if backpressure:

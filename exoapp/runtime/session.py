@@ -200,6 +200,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             )
             holder["loop"] = loop
             loop.rt_priority = cfg.loop.rt_priority
+            loop.overrun_burst = cfg.loop.overrun_burst
             backend.enable()
             ctx = ModeContext(
                 cfg=cfg,

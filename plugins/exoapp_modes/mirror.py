@@ -31,6 +31,8 @@ Options (``--option key=value``):
   ``q_min_deg=[-40,-10,nan,0,nan]`` ``q_max_deg=[10,80,nan,60,nan]``;
 * ``epsilon``: ε of Algorithm 1 (default ``refinement.epsilon``);
 * ``stale_s`` (default 0.25 s), ``jump_deg`` (default 10°);
+* ``inject``: ``KIND@SECONDS`` makes the planner fail from then on (``hang``, ``crash``, ``nan``
+  predictions, ``qp_fail``): the reliability suite's faults (docs/reliability.md);
 * ``planner``: ``auto`` (default: a worker process under ``--realtime``, inline under ``--fast``),
   ``process`` or ``thread`` (docs/runtime.md measures why a thread is not the default).
 """
@@ -38,6 +40,7 @@ Options (``--option key=value``):
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +58,8 @@ from exoapp.refine.planner import Refiner, check_range, plan_range
 from exoapp.refine.preemptive import preemptive_tune
 from exoapp.refine.qp import Plan, hold_plan
 
-OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg", "planner")
+OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg", "planner", "inject")
+INJECT_KINDS = ("hang", "crash", "nan", "qp_fail")  # fault injection (reliability suite)
 HISTORY = 64  # stream samples kept (0.64 s at 100 Hz)
 ROBOT_HISTORY_S = 0.5  # robot positions kept to compare with the delayed stream
 INSIDE_MARGIN_DEG = 1.0  # "inside the constraints" for the tracking figure: this far in
@@ -107,6 +111,18 @@ def _vec5(name: str, v: Any) -> np.ndarray:
     return np.radians(np.array(vals, dtype=float))
 
 
+def _parse_inject(v: Any) -> tuple[str, float]:
+    """``kind@time``: from ``time`` (s of control time) on, the planner fails as ``kind`` says."""
+    try:
+        kind, at = str(v).split("@")
+        t = float(at)
+    except ValueError:
+        raise ModeError(f"mirror: option inject: expected KIND@SECONDS, got {v!r}") from None
+    if kind not in INJECT_KINDS:
+        raise ModeError(f"mirror: option inject: {kind!r} is not one of {', '.join(INJECT_KINDS)}")
+    return kind, t
+
+
 class MirrorPlanner:
     """Steps 3-6 of the chain: history -> prediction -> Algorithm 1 -> the QP. Runs inline (``--fast``,
     or a ``planner=thread`` option) or in a worker process (``--realtime``: ``worker_factory``)."""
@@ -135,6 +151,21 @@ class MirrorPlanner:
         self._grid = (np.arange(self.n_past) - (self.n_past - 1)) / self.rate
         self._pred_t = np.arange(1, int(self.predictor.horizon) + 1) / self.rate
         self._plan_t = self.dt_plan * np.arange(1, self.n_knots + 1)
+        self.inject = _parse_inject(o["inject"]) if o.get("inject") else None
+
+    def _injected(self, t: float, mean: np.ndarray) -> np.ndarray:
+        """The reliability suite's faults, from their start time on (option ``inject``)."""
+        if self.inject is None or t < self.inject[1]:
+            return mean
+        kind = self.inject[0]
+        if kind == "hang":
+            time.sleep(3600.0)
+        if kind == "crash":
+            raise RuntimeError("injected predictor crash")
+        if kind == "nan":
+            return np.full_like(mean, np.nan)
+        self.refiner.qp.solver.settings.max_iter = 1  # qp_fail: every solve stops unsolved
+        return mean
 
     def plan(
         self,
@@ -176,6 +207,7 @@ class MirrorPlanner:
         for j in range(5):
             past[:, j] = np.interp(grid, ht, hq[:, j])
         mean, std = self.predictor.predict(past)
+        mean = self._injected(t, mean)
         self.n_pred += 1
         if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
             raise ExoappError(f"mirror: predictor {self.predictor.name} returned NaN or inf")
@@ -268,6 +300,8 @@ class MirrorMode(Mode):
                     raise ModeError(f"mirror: option {k}: expected a number in ({lo}, {hi}], got {x!r}")
         if options.get("planner", "auto") not in ("auto", "process", "thread"):
             raise ModeError(f"mirror: option planner: auto, process or thread, got {options['planner']!r}")
+        if "inject" in options:
+            _parse_inject(options["inject"])
         p = options.get("predictor", "auto")
         if not isinstance(p, str) or not p:
             raise ModeError(f"mirror: option predictor: expected a name or a path, got {p!r}")
@@ -319,6 +353,7 @@ class MirrorMode(Mode):
             "epsilon": self.eps,
             "stale_s": self.stale_s,
             "predictor": self.predictor_choice,
+            "inject": o.get("inject"),
         }
         if self.in_process:
             from exoapp.config import to_dict

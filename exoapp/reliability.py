@@ -1,0 +1,349 @@
+"""The fault-injection suite: every fault the issue lists, run on a real session, measured.
+
+Each :class:`FaultCase` runs a real mode in the simulation with one fault injected at a known time
+and reads the session's own files back: how long the robot took to reach a safe state (the
+compliant hold, or torque off for an emergency stop), how far any joint went past its range, and
+whether the files are complete (summary written, ticks contiguous, the recording readable, the
+cause logged as an event). ``exoapp faults`` runs them all and writes the table of docs/faults.md;
+``tests/test_faults.py`` runs the same cases (marker ``fault``) and asserts each stated bound.
+
+Faults that the program is meant to absorb rather than stop for (one late tick, a stream dropout, a
+stream glitch, a plan range that excludes the start pose) are "handled": the figure is the time to
+the event that records the handling, and the session must run to its planned end.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from exoapp.backends.base import Sensors
+from exoapp.backends.faults import Fault
+from exoapp.modes.base import Mode, ModeContext, Reference
+
+STOPPED, ESTOPPED = 3, 4
+MAX_EXCURSION_DEG = 3.0  # no joint may pass its range by more than the safety tolerance
+
+
+class StallMode(Mode):
+    """Holds the start pose; its step sleeps ``stall_ms`` once at ``at_s`` (a tick overrun)."""
+
+    name: ClassVar[str] = "stall"
+    summary: ClassVar[str] = "hold, with one stalled tick (fault injection)"
+
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        pass
+
+    def enter(self, ctx: ModeContext) -> None:
+        self.q0 = ctx.sensors.q.copy()
+        self.at = float(ctx.options.get("at_s", 1.0))
+        self.stall = float(ctx.options.get("stall_ms", 3.0)) / 1e3
+        self.done = False
+
+    def step(self, t: float, sensors: Sensors, ref: Reference) -> None:
+        ref.q_d[:] = self.q0
+        ref.q_r[:] = self.q0
+        if not self.done and t >= self.at:
+            self.done = True
+            time.sleep(self.stall)
+
+
+@dataclass
+class FaultCase:
+    name: str
+    fault: str  # what is injected, for people
+    expect: str  # "stop" | "estop" | "handled"
+    onset_s: float
+    bound_s: float  # stated time from the fault to the safe state (or to the handling event)
+    cause: str  # the event kind that records the cause
+    mode: Any = "hold"
+    scenario: str | None = "no-patient"
+    duration_s: float = 3.0
+    realtime: bool = False
+    faults: list[Fault] = field(default_factory=list)
+    mode_options: dict[str, Any] = field(default_factory=dict)
+    overrides: dict[str, Any] = field(default_factory=dict)
+    process: str = ""  # "sigint" | "sigterm" | "sigkill" | "full_disk": run as a child process
+
+
+MIRROR = {"predictor": "forward"}
+TRACK = {"amplitude_deg": [10.0, 15.0, 10.0, 15.0, 10.0], "period_s": 3.0, "ramp_s": 0.5}
+
+CASES: tuple[FaultCase, ...] = (
+    FaultCase("tick overrun", "one tick stalls 3 ms", "handled", 1.0, 0.01, "loop.overrun",
+              mode=StallMode, realtime=True, mode_options={"at_s": 1.0, "stall_ms": 3.0}),
+    FaultCase("overrun burst", "the tick stalls 40 ms", "stop", 1.0, 0.4, "safety.overrun",
+              mode=StallMode, realtime=True, mode_options={"at_s": 1.0, "stall_ms": 40.0}),
+    FaultCase("planner hangs", "the mirroring planner stops answering", "stop", 1.5, 0.8,
+              "safety.mode_fault", mode="mirror", realtime=True, duration_s=4.0,
+              mode_options={**MIRROR, "inject": "hang@1.5"}),
+    FaultCase("planner crashes", "the predictor raises", "stop", 1.5, 0.3, "safety.mode_fault",
+              mode="mirror", mode_options={**MIRROR, "inject": "crash@1.5"}),
+    FaultCase("planner NaN", "the predictor returns NaN", "stop", 1.5, 0.3, "safety.mode_fault",
+              mode="mirror", mode_options={**MIRROR, "inject": "nan@1.5"}),
+    FaultCase("QP fails", "every refinement solve stops unsolved", "stop", 1.5, 0.6, "refine.failed",
+              mode="mirror", mode_options={**MIRROR, "inject": "qp_fail@1.5"}),
+    FaultCase("QP start outside its range", "plan range excludes the start pose", "handled", 0.0,
+              0.05, "refine.slack", mode="mirror",
+              mode_options={**MIRROR, "q_min_deg": [-10.0, 35.0, -20.0, 0.0, -20.0]}),
+    FaultCase("sensor stale", "joint 2 encoder stops answering", "stop", 1.5, 0.3, "safety.stale",
+              mode="track", mode_options=TRACK, faults=[Fault("stale", 1.5, joint=2)]),
+    FaultCase("sensor frozen", "joint 2 encoder value sticks (age fresh)", "stop", 1.5, 0.4,
+              "safety.implausible", mode="track", mode_options=TRACK, faults=[Fault("frozen", 1.5, joint=2)]),
+    FaultCase("sensor jump", "joint 4 reading jumps 10°", "stop", 1.5, 0.3, "safety.implausible",
+              mode="track", mode_options=TRACK,
+              faults=[Fault("jump", 1.5, joint=4, value=math.radians(10.0))]),
+    FaultCase("sensor NaN", "joint 3 reads NaN", "stop", 1.5, 0.3, "safety.nonfinite",
+              mode="track", mode_options=TRACK, faults=[Fault("nan", 1.5, joint=3)]),
+    FaultCase("excessive interaction torque", "joint 2 cuff reads 40 N·m", "stop", 1.5, 0.3,
+              "safety.tau_e", faults=[Fault("tau_e_offset", 1.5, joint=2, value=40.0)]),
+    FaultCase("stream dropout", "healthy-arm capture lost for 1.5 s", "handled", 1.5, 0.3,
+              "mirror.stream_lost", mode="mirror", mode_options=MIRROR, duration_s=4.5,
+              scenario="mirror-ueadl"),
+    FaultCase("stream jump", "healthy-arm joint 2 jumps 40° for 50 ms", "handled", 1.5, 0.05,
+              "mirror.stream_jump", mode="mirror", mode_options=MIRROR,
+              faults=[Fault("q_h_jump", 1.5, 1.55, joint=2, value=math.radians(40.0))]),
+    FaultCase("emergency stop", "the e-stop input", "estop", 1.5, 0.002, "safety.estop",
+              faults=[Fault("estop_input", 1.5)]),
+    FaultCase("SIGINT", "Ctrl-C mid-session", "stop", 1.5, 0.4, "operator.stop", realtime=True,
+              duration_s=20.0, process="sigint"),
+    FaultCase("SIGTERM", "SIGTERM mid-session", "stop", 1.5, 0.4, "operator.stop", realtime=True,
+              duration_s=20.0, process="sigterm"),
+    FaultCase("SIGKILL", "the control process killed", "killed", 1.5, 0.0, "", realtime=True,
+              duration_s=20.0, process="sigkill"),
+    FaultCase("full disk", "the sessions folder fills up", "unrecorded stop", 0.0, 0.0, "",
+              duration_s=120.0, process="full_disk"),
+)  # fmt: skip
+
+
+def _stream_dropout(case: FaultCase, root: Path) -> Path:
+    """The scenario of ``stream dropout``: mirror-ueadl with a capture dropout window."""
+    from exoapp.backends.sim.scenario import load_scenario
+
+    sc = load_scenario("mirror-ueadl").to_dict()  # type: ignore[arg-type]
+    sc.setdefault("stream", {})["dropout_windows_s"] = [[case.onset_s, case.onset_s + 1.5]]
+    import tomli_w
+
+    p = root / "stream-dropout.toml"
+    p.write_text(tomli_w.dumps(sc))
+    return p
+
+
+def _run_in_process(case: FaultCase, root: Path) -> Path:
+    from exoapp.runtime.session import RunOptions, run_session
+
+    scenario: Any = case.scenario
+    if case.name == "stream dropout":
+        scenario = _stream_dropout(case, root)
+    return run_session(
+        RunOptions(
+            mode=case.mode,
+            scenario=scenario,
+            duration_s=case.duration_s,
+            seed=0,
+            realtime=case.realtime,
+            sessions_dir=root / "s",
+            mode_options=dict(case.mode_options),
+            overrides=dict(case.overrides),
+            faults=list(case.faults),
+        )
+    )
+
+
+def _wait_rows(root: Path, rows: int, timeout: float = 60.0) -> Path:
+    from exoapp.sessions import readers
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        dirs = [p for p in root.iterdir() if p.is_dir()] if root.exists() else []
+        try:  # the folder appears before its files: keep polling until rows are there
+            ready = bool(dirs) and len(readers.signal_parts(dirs[0])) >= 2
+            if ready and readers.read_signals(dirs[0]).num_rows >= rows:
+                return dirs[0]
+        except Exception:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError("the session never got going")
+
+
+def _run_as_process(case: FaultCase, root: Path) -> tuple[Path, str]:
+    """Run ``exoapp run`` as a child; deliver the signal (or fill the disk); return (session, stderr)."""
+    sessions = root / "s"
+    cmd = [sys.executable, "-m", "exoapp.cli", "run", "--mode", "hold", "--duration", str(case.duration_s),
+           "--quiet", "--sessions", str(sessions), "--realtime" if case.realtime else "--fast"]  # fmt: skip
+    if case.process == "full_disk":
+        sessions.mkdir(parents=True)
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(sessions)],
+                             capture_output=True, text=True, check=False)  # fmt: skip
+        if res.returncode != 0:
+            raise NotRunnableError(f"cannot mount a tmpfs here ({res.stderr.strip()})")
+        try:
+            out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+            (session,) = [p for p in sessions.iterdir() if p.is_dir()]
+            import shutil
+
+            keep = root / "kept"
+            shutil.copytree(session, keep)
+            return keep, out.stderr
+        finally:
+            subprocess.run(["umount", "-l", str(sessions)], capture_output=True, check=False)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        session = _wait_rows(sessions, int(case.onset_s * 1000))
+        sig = {"sigint": signal.SIGINT, "sigterm": signal.SIGTERM, "sigkill": signal.SIGKILL}[case.process]
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if case.process == "sigkill":
+        time.sleep(1.0)  # the recorder notices its parent is gone and closes the files
+    return session, err.decode(errors="replace")
+
+
+class NotRunnableError(Exception):
+    """The case cannot run on this machine (e.g. no tmpfs for the full-disk case)."""
+
+
+def measure(case: FaultCase, session: Path, stderr: str = "") -> dict[str, Any]:
+    from exoapp.config import read_toml
+    from exoapp.sessions import readers
+
+    out: dict[str, Any] = {
+        "case": case.name,
+        "fault": case.fault,
+        "expect": case.expect,
+        "bound_s": case.bound_s,
+    }
+    try:
+        s = readers.read_summary(session)
+    except Exception:
+        if case.process not in ("sigkill", "full_disk"):
+            raise
+        s = {
+            "status": "no summary (killed)" if case.process == "sigkill" else "no summary (disk full)"
+        }  # the next `exoapp run` reports it and keeps the files
+    events = readers.read_events(session)
+    kinds = [e["kind"] for e in events]
+    cols = ["t", "tick", "safety_state"] + [f"q_{i}" for i in range(1, 6)]
+    sig = readers.signals_numpy(session, cols)
+    cfg = read_toml(session / "config.toml")
+    lo = np.radians(cfg["robot"]["q_min_deg"])
+    hi = np.radians(cfg["robot"]["q_max_deg"])
+    q = np.stack([sig[f"q_{i}"] for i in range(1, 6)], 1)
+    exc = np.maximum(q - hi, lo - q).max(initial=0.0)
+    out["worst_excursion_deg"] = max(0.0, math.degrees(float(exc)))
+    ticks = sig["tick"]
+    contiguous = bool(len(ticks)) and bool(np.array_equal(ticks, np.arange(len(ticks))))
+    try:
+        rrd_ok = len(readers.rrd_entity_paths(session)) > 0
+    except Exception:
+        rrd_ok = False
+    onset = case.onset_s
+    cause_t = next((e["t"] for e in events if e["kind"] == case.cause), None) if case.cause else None
+    if case.process in ("sigint", "sigterm") and cause_t is not None:
+        onset = cause_t  # the signal's arrival, as the session logged it
+    t, state = sig["t"], sig["safety_state"]
+    safe = (state >= (ESTOPPED if case.expect == "estop" else STOPPED)) & (t >= onset - 1e-9)
+    if case.expect in ("stop", "estop"):
+        t_safe = float(t[np.argmax(safe)]) - onset if safe.any() else math.inf
+    elif case.expect == "handled":
+        t_safe = (cause_t - onset) if cause_t is not None else math.inf
+    else:
+        t_safe = math.nan
+    out["time_to_safe_s"] = t_safe
+    out["cause_logged"] = case.cause in kinds if case.cause else None
+    status = s.get("status")
+    if case.process == "sigkill":
+        files_ok = contiguous and rrd_ok and len(ticks) >= int(case.onset_s * 1000) - 1000
+        out["files"] = f"readable prefix of {len(ticks)} ticks ({status})" if files_ok else f"NO ({status})"
+    elif case.process == "full_disk":
+        one_line = [ln for ln in stderr.splitlines() if ln.strip()]
+        files_ok = contiguous and len(one_line) == 1 and "disk is full" in one_line[0]
+        out["files"] = "written prefix readable, one clear line" if files_ok else "NO"
+    else:
+        files_ok = status == "complete" and contiguous and rrd_ok and len(ticks) == s.get("ticks")
+        out["files"] = "complete" if files_ok else f"NO ({status})"
+    stopped_early = s.get("stopped_by") != "end of session"
+    if case.expect == "handled":
+        files_ok = files_ok and not stopped_early
+    within = case.expect in ("killed", "unrecorded stop") or t_safe <= case.bound_s + 1e-9
+    out["passed"] = bool(
+        files_ok and within and out["worst_excursion_deg"] <= MAX_EXCURSION_DEG
+        and (out["cause_logged"] is not False)
+    )  # fmt: skip
+    out["stopped_by"] = s.get("stopped_by")
+    out["session"] = str(session)
+    return out
+
+
+def run_case(case: FaultCase, root: Path) -> dict[str, Any]:
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        if case.process:
+            session, err = _run_as_process(case, root)
+            return measure(case, session, err)
+        return measure(case, _run_in_process(case, root))
+    except NotRunnableError as e:
+        return {"case": case.name, "fault": case.fault, "expect": case.expect, "passed": None, "note": str(e)}
+
+
+def run_all(
+    only: list[str] | None = None, root: Path | None = None, progress: Callable[[str], None] | None = None
+) -> list[dict[str, Any]]:
+    say = progress or (lambda m: None)
+    tmp = None if root is not None else tempfile.TemporaryDirectory(prefix="exoapp-faults-")
+    base = root or Path(tmp.name)  # type: ignore[union-attr]
+    try:
+        out = []
+        for i, case in enumerate(CASES):
+            if only and case.name not in only:
+                continue
+            say(f"[{i + 1}/{len(CASES)}] {case.name}")
+            out.append(run_case(case, base / f"{i:02d}"))
+        return out
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def markdown(results: list[dict[str, Any]], command: str) -> str:
+    lines = [
+        "# Fault-injection suite",
+        "",
+        f"Generated by `{command}` ({time.strftime('%Y-%m-%d')}); each row is a real session in the",
+        "simulation with the fault injected (exoapp/reliability.py, docs/safety.md). *Time to safe state*:",
+        "from the fault to the compliant hold (torque off for the emergency stop); for handled faults, to",
+        "the event that records the handling, with the session running on to its end. *Worst excursion*:",
+        f"the furthest any joint went past its range (limit {MAX_EXCURSION_DEG}°).",
+        "",
+        "| fault | injected | expected | time to safe state | stated bound | worst excursion "
+        "| files complete | passed |",
+        "|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in results:
+        if r.get("passed") is None:
+            note = r.get("note")
+            lines.append(f"| {r['case']} | {r['fault']} | {r['expect']} | not run: {note} | | | | |")
+            continue
+        t = r["time_to_safe_s"]
+        ts = "-" if math.isnan(t) else ("never" if math.isinf(t) else f"{t * 1e3:.0f} ms")
+        bound = "-" if r["expect"] in ("killed", "unrecorded stop") else f"{r['bound_s'] * 1e3:.0f} ms"
+        files = "yes" if not str(r["files"]).startswith("NO") else "no"
+        files += "" if r["files"] == "complete" else f" ({r['files']})"
+        lines.append(
+            f"| {r['case']} | {r['fault']} | {r['expect']} | {ts} | {bound} | "
+            f"{r['worst_excursion_deg']:.2f}° | {files} | {'yes' if r['passed'] else 'NO'} |"
+        )
+    return "\n".join(lines) + "\n"
