@@ -1,0 +1,109 @@
+"""``exoapp eval passive`` (Figures 19-20) and ``exoapp patients`` (patient profiles, docs/passive.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from exoapp.commands import fail, session_bars
+from exoapp.commands.evaluate import eval_app
+from exoapp.errors import ExoappError
+
+
+def _f(x: Any, spec: str = ".3f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+@eval_app.command("passive")
+def passive_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    seed: Annotated[int, typer.Option(help="random seed, the same for both sessions")] = 0,
+    restarts: Annotated[int | None, typer.Option(help="restarts (default passive.restarts)")] = None,
+    max_iterations: Annotated[
+        int | None, typer.Option(help="largest iterations of a restart (default passive.max_iterations)")
+    ] = None,
+    n_explore: Annotated[int | None, typer.Option(help="N_s (default passive.n_explore)")] = None,
+    score: Annotated[
+        str, typer.Option(help="anomaly score: proxy (stand-in), auto (the live detector if enabled), none")
+    ] = "proxy",
+    config: Annotated[
+        Path | None, typer.Option(help="config TOML for every session (docs/config.md), e.g. the detector's")
+    ] = None,
+    sessions: Annotated[
+        Path | None, typer.Option(help="keep the two sessions in this folder (default: a temporary one)")
+    ] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+) -> None:
+    """Individualize the raise-arm assistance for a simulated severely impaired patient with and
+    without online refinement (same seed); print iterations, spread and Figure 20's metrics."""
+    from exoapp.eval.passive import run
+
+    if score not in ("proxy", "auto", "none"):
+        fail(ExoappError(f"--score {score!r}: expected proxy, auto or none"))
+    try:
+        with session_bars(quiet or as_json) as bar:
+            res = run(
+                seed=seed,
+                restarts=restarts,
+                max_iterations=max_iterations,
+                n_explore=n_explore,
+                score=score,
+                config=config,
+                sessions_dir=sessions,
+                progress=(lambda t, total: bar("passive (2 sessions)", t, total)) if bar else None,
+            )
+    except ExoappError as e:
+        fail(e)
+        return
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    w, wo = res["with_refinement"], res["without_refinement"]
+    typer.echo(f"passive following, seed {seed}, score {score}, scenario {res['scenario']}")
+    typer.echo(f"{'':28}{'with refinement':>18}{'without':>12}{'paper (with/without)':>24}")
+    it_w, it_wo = _f(w["iterations"], "d"), _f(wo["iterations"], "d")
+    typer.echo(f"{'iterations (kept restart)':28}{it_w:>18}{it_wo:>12}{'55 / 67':>24}")
+    typer.echo(
+        f"{'final spread (deg)':28}{_f(w['spread_deg']):>18}{_f(wo['spread_deg']):>12}{'narrower with':>24}"
+    )
+    for k, label in (
+        ("rmse_deg", "normalized RMSE"),
+        ("score", "normalized score"),
+        ("cost", "normalized cost"),
+    ):
+        a = (w["normalized"] or {}).get(k)
+        b = (wo["normalized"] or {}).get(k)
+        typer.echo(f"{label:28}{_f(a):>18}{_f(b):>12}{'< 1, lowest with':>24}")
+    for k, v in res["checks"].items():
+        typer.echo(f"  {'ok  ' if v else 'FAIL'} {k}")
+
+
+def patients_cmd(
+    profiles: Annotated[
+        Path | None, typer.Option(help="profiles folder (default passive.profiles_dir)")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the list as JSON")] = False,
+) -> None:
+    """List the patient profiles of passive following (docs/passive.md)."""
+    from exoapp.config import AppConfig
+    from exoapp.promp.profile import list_profiles
+
+    root = profiles or Path(AppConfig().passive.profiles_dir)
+    rows = list_profiles(root)
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    if not rows:
+        typer.echo(f"no patient profiles in {root} (start one: exoapp run --mode passive --patient ID)")
+        return
+    typer.echo(f"{'patient':16}{'sessions':>9}{'repetitions':>13}  {'phase':10}{'iterations':>11}  updated")
+    for r in rows:
+        if "error" in r:
+            typer.echo(f"{r['patient']:16}  unreadable: {r['error']}")
+            continue
+        it = "-" if r["iterations"] is None else str(r["iterations"])
+        counts = f"{r['sessions']:>9}{r['repetitions']:>13}"
+        typer.echo(f"{r['patient']:16}{counts}  {r['phase']:10}{it:>11}  {r['updated']}")
