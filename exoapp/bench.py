@@ -108,12 +108,12 @@ def _timeit(fn: Callable[[], object], n: int) -> dict[str, float]:
 
 def component_costs(n: int = 20000) -> dict[str, Any]:
     """Per-call costs of the tick's parts on realistic inputs (a recorded-like state)."""
-    from exoapp.refine.planner import bench_qp
     from exoapp.backends.base import Sensors
     from exoapp.config import AppConfig
     from exoapp.control.impedance import ImpedanceController
     from exoapp.control.safety import Safety, SafetyLimits
     from exoapp.modes.base import Reference
+    from exoapp.refine.planner import bench_qp
     from exoapp.robot.dynamics import Dynamics
     from exoapp.runtime.ring import RingBuffer
     from exoapp.runtime.signals import N_COLUMNS, TickRecord
@@ -178,8 +178,8 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
         "controller_safety_dynamics": _timeit(control_total, n),
         "logging_per_tick": _timeit(logging, n),
         "refinement_qp": bench_qp(),
-        "predictor_32_samples": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=6)},
-        "detector_score": {"p50_us": None, "p99_us": None, "note": NOT_YET.format(n=7)},
+        "predictor_32_samples": __import__("exoapp.predict.bench", fromlist=["cost"]).cost(),
+        "detector_score": __import__("exoapp.detect.bench", fromlist=["score_cost"]).score_cost(),
     }
 
 
@@ -202,8 +202,39 @@ def _children(pid: int) -> list[int]:
         return []
 
 
+def workload(mode: str) -> dict[str, Any]:
+    """What the control-loop measurement runs. ``mirror`` (the default) is the issue's case: active
+    mirroring of a UE-ADL trial with the predictor (the diffusion model when its weights are there)
+    and the anomaly detector live (when its weights are there); any other mode runs alone."""
+    if mode != "mirror":
+        return {"mode": mode, "scenario": None, "overrides": {}, "mode_options": {}, "models": {}}
+    from exoapp.config import AppConfig
+
+    cfg = AppConfig()
+    detector_weights = Path(cfg.detector.weights or "weights/detector.safetensors")
+    predictor_weights = Path(cfg.predictor.weights)
+    overrides: dict[str, Any] = {}
+    if detector_weights.is_file():
+        overrides["detector"] = {"enabled": True}
+    return {
+        "mode": "mirror",
+        "scenario": "mirror-ueadl",
+        "overrides": overrides,
+        "mode_options": {"predictor": "auto"},
+        "models": {
+            "predictor": "diffusion" if predictor_weights.is_file() else "forward_integration (no weights)",
+            "detector": "diffusion" if detector_weights.is_file() else "off (no weights)",
+        },
+    }
+
+
 def session_run(
-    mode: str, duration_s: float, realtime: bool, root: Path, sample_memory: bool = False
+    mode: str,
+    duration_s: float,
+    realtime: bool,
+    root: Path,
+    sample_memory: bool = False,
+    work: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[tuple[float, int]]]:
     """Run a session; return its summary and (t, RSS of this process + recorder) samples."""
     from exoapp.runtime.session import RunOptions, run_session
@@ -223,8 +254,18 @@ def session_run(
     if th:
         th.start()
     try:
+        w = work or {}
         path = run_session(
-            RunOptions(mode=mode, duration_s=duration_s, realtime=realtime, sessions_dir=root, seed=0)
+            RunOptions(
+                mode=mode,
+                duration_s=duration_s,
+                realtime=realtime,
+                sessions_dir=root,
+                seed=0,
+                scenario=w.get("scenario"),
+                overrides=w.get("overrides", {}),
+                mode_options=w.get("mode_options", {}),
+            )
         )
     finally:
         done.set()
@@ -277,10 +318,11 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
 def run_bench(
     duration_s: float = 60.0,
     memory_s: float = 600.0,
-    mode: str = "hold",
+    mode: str = "mirror",
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     say = progress or (lambda msg: None)
+    work = workload(mode)
     out: dict[str, Any] = {
         "machine": {
             "hostname": platform.node(),
@@ -300,7 +342,7 @@ def run_bench(
         lc = AppConfig().loop
         bare = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority)
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
-        summary, _ = session_run(mode, duration_s, True, root / "rt")
+        summary, _ = session_run(mode, duration_s, True, root / "rt", work=work)
         session_dir = next((root / "rt").iterdir())
         loop = summary["loop"]
         late = {"p50": loop["late_p50_s"], "p99": loop["late_p99_s"], "max": loop["late_max_s"]}
@@ -314,9 +356,11 @@ def run_bench(
                 "missed": loop["missed"],
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
-                "models_running": False,
-                "note": "mirroring mode and both models: not implemented yet (issues 5-7); "
-                f"measured with mode {mode!r}",
+                "mode": mode,
+                "scenario": work["scenario"],
+                "models": work["models"],
+                "worker_errors": summary.get("worker_errors"),
+                "stopped_by": summary.get("stopped_by"),
             },
             "bare": bare,
             "late_p99_ratio": (late["p99"] / bare["late_s"]["p99"]) if bare["late_s"]["p99"] > 0 else None,
@@ -325,15 +369,20 @@ def run_bench(
         say("component costs")
         out["components"] = component_costs()
         say("--fast real-time factor")
-        fast, _ = session_run(mode, 20.0, False, root / "fast")
+        fast, _ = session_run("hold", 20.0, False, root / "fast")
+        with_models = None
+        if mode == "mirror":
+            fast_m, _ = session_run(mode, 20.0, False, root / "fast-models", work=work)
+            with_models = fast_m["realtime_factor"]
         out["fast"] = {
             "realtime_factor_without_models": fast["realtime_factor"],
-            "realtime_factor_with_models": None,
-            "note_with_models": NOT_YET.format(n="6, 7"),
+            "without_models": "hold",
+            "realtime_factor_with_models": with_models,
+            "with_models": work["models"] if mode == "mirror" else None,
         }
-        out["can"] = {"bus_load": None, "round_trip_s": None, "note": NOT_YET.format(n=9)}
+        out["can"] = __import__("exoapp.backends.can.bench", fromlist=["can_bench"]).can_bench()
         say(f"memory over a {memory_s:.0f} s session (--fast)")
-        _, samples = session_run(mode, memory_s, False, root / "mem", sample_memory=True)
+        _, samples = session_run(mode, memory_s, False, root / "mem", sample_memory=True, work=work)
         out["memory"] = {"session_s": memory_s, **memory_figures(samples, memory_s)}
     out["targets"] = targets(out)
     return out
@@ -404,7 +453,10 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     def us(x: float | None) -> str:
         return "n/a" if x is None else f"{x * 1e6:8.1f}"
 
-    head = f"control loop, {r['duration_s']:.0f} s realtime ({r['mode']})"
+    models = lo.get("models") or {}
+    what = r["mode"] + (f": predictor {models['predictor']}, detector {models['detector']}" if models else "")
+    lines.append(f"control loop, {r['duration_s']:.0f} s realtime ({what})")
+    head = ""
     lines.append(f"{head:<40}    p50 us   p99 us  p99.9 us   max us  missed")
     for name, d in (("exoapp", lo), ("bare loop", bare)):
         ls = d["late_s"]
@@ -419,7 +471,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         else:
             lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}")
     lines.append("")
-    lines.append(f"--fast real-time factor (no models): {r['fast']['realtime_factor_without_models']:.1f}x")
+    f = r["fast"]
+    lines.append(f"--fast real-time factor (hold, no models): {f['realtime_factor_without_models']:.1f}x")
+    if f.get("realtime_factor_with_models") is not None:
+        lines.append(
+            f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"
+        )
     m = r["memory"]
     lines.append(
         f"memory over {m['session_s']:.0f} s: peak {m['peak_rss_MB']:.0f} MB, growth "

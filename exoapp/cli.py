@@ -77,7 +77,25 @@ def run(
         Path | None, typer.Option(help="friction calibration TOML from `exoapp calibrate friction`")
     ] = None,
     option: Annotated[list[str] | None, typer.Option(help="mode option key=value (repeatable)")] = None,
+    patient: Annotated[
+        str | None, typer.Option(help="--mode passive: patient profile ID to continue (exoapp patients)")
+    ] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+    can_interface: Annotated[
+        str | None,
+        typer.Option(help="--backend can: python-can interface of every bus (socketcan, pcan, virtual ...)"),
+    ] = None,
+    can_channel: Annotated[
+        str | None,
+        typer.Option(help="--backend can: channel per bus in use, comma-separated (can0,can1,can2)"),
+    ] = None,
+    emulate: Annotated[
+        bool, typer.Option(help="--backend can: run the PyBullet device emulators on the virtual interface")
+    ] = False,
+    yes: Annotated[
+        bool,
+        typer.Option("--yes", "--confirm-enable", help="--backend can: enable the motors without asking"),
+    ] = False,
 ) -> None:
     """Run a training session and record it under SESSIONS/<timestamp>-<mode>/."""
     from exoapp.commands import session_bars
@@ -95,8 +113,12 @@ def run(
             sessions_dir=sessions,
             gui=gui,
             config=config,
-            mode_options=_parse_options(option or []),
+            mode_options={**_parse_options(option or []), **({"patient": patient} if patient else {})},
             overrides={"controller": {"friction_file": str(friction)}} if friction else {},
+            can_interface=can_interface,
+            can_channel=can_channel,
+            emulate=emulate,
+            confirm_enable=yes,
         )
         label = f"{mode} ({'realtime' if realtime else 'fast'})"
         with session_bars(quiet) as bar:
@@ -155,7 +177,9 @@ def bench(
     as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False,
     duration: Annotated[float, typer.Option(help="seconds of realtime control loop (and bare loop)")] = 60.0,
     memory_duration: Annotated[float, typer.Option(help="seconds of the --fast memory session")] = 600.0,
-    mode: Annotated[str, typer.Option(help="mode to run in the control-loop measurement")] = "hold",
+    mode: Annotated[
+        str, typer.Option(help="mode of the control-loop measurement (mirror: with the models)")
+    ] = "mirror",
     history: Annotated[Path, typer.Option(help="history file (JSON lines)")] = Path(
         "sessions/bench-history.jsonl"
     ),
@@ -169,6 +193,26 @@ def bench(
     result = run_bench(duration, memory_duration, mode, progress=say)
     prev = append_history(result, history)
     typer.echo(json.dumps(result, indent=2) if as_json else table(result, prev), nl=not as_json)
+
+
+@app.command()
+def doctor(
+    sessions: Annotated[Path, typer.Option(help="the sessions folder to check")] = Path("sessions"),
+) -> None:
+    """Check this machine: libraries, weights, robot model, dataset, disk, real-time priority, CAN."""
+    from exoapp.doctor import FAIL, OK, run
+
+    root = Path(__file__).resolve().parents[1]
+    checks = run(root, sessions)
+    for c in checks:
+        colour = {OK: typer.colors.GREEN, FAIL: typer.colors.RED}.get(c.status, typer.colors.YELLOW)
+        typer.secho(f"{c.status:>4}  {c.name:<28} {c.detail}", fg=colour)
+        if c.fix and c.status != OK:
+            typer.echo(f"      {'':<28} fix: {c.fix}")
+    bad = [c for c in checks if c.status == FAIL]
+    typer.echo(f"{len(checks)} checks: {len(bad)} failed, {sum(c.status != OK for c in checks) - len(bad)} warnings")
+    if bad:
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -252,13 +296,19 @@ def view(session: Annotated[Path, typer.Argument(help="a session folder")]) -> N
 from exoapp.commands.calibrate import calibrate_app  # noqa: E402
 from exoapp.commands.evaluate import eval_app  # noqa: E402
 from exoapp.commands.train import train_app  # noqa: E402
+from exoapp.commands.can import can_app  # noqa: E402
 
 # Model commands register themselves on train_app / eval_app when their module is imported.
 # (one import per model module below)
+import exoapp.commands.predictor  # noqa: E402, F401
+import exoapp.commands.detector  # noqa: E402, F401
+import exoapp.commands.passive  # noqa: E402
 
 app.add_typer(calibrate_app, name="calibrate")
 app.add_typer(eval_app, name="eval")
 app.add_typer(train_app, name="train")
+app.add_typer(can_app, name="can")
+app.command("patients")(exoapp.commands.passive.patients_cmd)
 
 
 def main() -> None:  # pragma: no cover

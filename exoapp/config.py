@@ -276,6 +276,188 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
+class PredictorConfig:
+    """The intention predictor of active mirroring (issue 6, docs/predictor.md)."""
+
+    weights: str = param("weights/predictor.safetensors", "-", "diffusion predictor weights (safetensors)")
+    samples: int = param(32, "-", "diffusion samples per prediction (mean and std of eq. 19)", lo=32, hi=1024)
+    ddim_steps: int = param(0, "-", "DDIM steps (0: the value stored with the weights)", lo=0, hi=100)
+    rate_hz: float = param(
+        100.0, "Hz", "history and prediction rate; must match the weights", lo=10.0, hi=1000.0
+    )
+    threads: int = param(1, "-", "torch CPU threads of the predictor", lo=1, hi=4)
+    seed: int = param(0, "-", "seed of the diffusion noise (a fixed generator)", lo=0)
+    fi_std0_deg: float = param(0.0, "deg", "forward integration: std offset sigma0", lo=0.0, hi=10.0)
+    fi_std_step_deg: float = param(0.0165, "deg", "forward integration: std term sigma1 * k", lo=0.0, hi=10.0)
+    fi_std_step2_deg: float = param(
+        0.008, "deg", "forward integration: std term sigma2 * k^2", lo=0.0, hi=10.0
+    )
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """The live anomaly detector (issue 7, docs/detector.md): off unless asked for, so that a session
+    never changes behaviour because a weights file happens to exist."""
+
+    enabled: bool = param(False, "-", "score the interaction live and feed s to w(s), eq. (40)")
+    model: str = param("diffusion", "-", "diffusion, or vae (the baseline)")
+    weights: str = param(
+        "", "-", "weights file (empty: weights/detector.safetensors, or weights/vae.safetensors for vae)"
+    )
+    rate_hz: float = param(20.0, "Hz", "how often the worker scores the latest window", lo=20.0, hi=200.0)
+    sample_rate_hz: float = param(
+        0.0,
+        "Hz",
+        "window sample rate (block means of the 1 kHz ticks); 0: the weights' own, else must match them",
+        lo=0.0,
+        hi=1000.0,
+    )
+    ddim_steps: int = param(
+        0, "-", "DDIM steps from nu = 60 back to 0 (diffusion; 0: the weights' calibrated value)", lo=0, hi=60
+    )
+    fixed_noise: bool = param(True, "-", "the same noise every call, so a window always gets the same score")
+    threads: int = param(1, "-", "torch threads of the scoring worker", lo=1, hi=4)
+
+
+@dataclass(frozen=True)
+class CanBusConfig:
+    """One CAN bus: a python-can interface and channel (docs/can.md)."""
+
+    interface: str = param("virtual", "-", "python-can interface: socketcan, pcan, kvaser, virtual, ...")
+    channel: str = param(
+        "", "-", "channel (empty: the interface's usual name for this bus: can0, PCAN_USBBUS1, 0, exo0 ...)"
+    )
+    bitrate: int = param(1_000_000, "bit/s", "bit rate", lo=10_000, hi=1_000_000)
+
+
+@dataclass(frozen=True)
+class CanDeviceConfig:
+    """One device on a bus. -1 / 0 pick the default assignment of docs/can.md."""
+
+    bus: int = param(
+        -1, "-", "bus index 0-2 (-1: default: joints 1-2 bus 0, 3-4 bus 1, 5 and node bus 2)", lo=-1, hi=2
+    )
+    can_id: int = param(
+        0,
+        "-",
+        "CAN id (0: default: the joint number; the node's frames are fixed by the DBC)",
+        lo=0,
+        hi=0x7FF,
+    )
+    rate_hz: float = param(
+        0.0, "Hz", "command/reply rate (0: every control tick); must divide loop.rate_hz", lo=0, hi=4000
+    )
+    reply_deadline_s: float = param(
+        9e-4, "s", "a reply is due this long after its command; later counts as missed", lo=1e-4, hi=0.1
+    )
+
+
+@dataclass(frozen=True)
+class MitRangeConfig:
+    """MIT-mode field ranges of the AK80-64 firmware (CubeMars manual's table; sources disagree)."""
+
+    p_max_rad: float = param(12.5, "rad", "position range ±", lo=0, lo_open=True)
+    v_max_rad_s: float = param(8.0, "rad/s", "velocity range ±", lo=0, lo_open=True)
+    t_max_Nm: float = param(144.0, "N·m", "torque range ±", lo=0, lo_open=True)
+    kp_max: float = param(500.0, "N·m/rad", "Kp range [0, kp_max]", lo=0, lo_open=True)
+    kd_max: float = param(5.0, "N·m·s/rad", "Kd range [0, kd_max]", lo=0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class JointModuleRangeConfig(MitRangeConfig):
+    """MIT-style field ranges of the direct-drive joint modules of joints 1-2 (their firmware)."""
+
+    p_max_rad: float = param(4.0, "rad", "position range ±", lo=0, lo_open=True)
+    v_max_rad_s: float = param(10.0, "rad/s", "velocity range ±", lo=0, lo_open=True)
+    t_max_Nm: float = param(60.0, "N·m", "torque range ±", lo=0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class PassiveConfig:
+    """Passive following: ProMP references individualized per patient, Algorithm 3 (issue 8,
+    docs/passive.md, exoapp/promp/)."""
+
+    n_basis: int = param(10, "-", "D: normalized Gaussian basis functions per joint, eq. (28)", lo=3, hi=50)
+    basis_width: float = param(1.0, "-", "basis width in units of the centre spacing", lo=0.2, hi=5.0)
+    ridge: float = param(1e-6, "-", "ridge λ of the weight fit, eq. (35)", lo=0.0, hi=1.0)
+    n_explore: int = param(40, "-", "N_s: exploration repetitions sampled from the demonstrations", lo=2)
+    temperature: float = param(
+        0.003, "rad²·s", "λ_p of the weights exp(-S/λ_p), eq. (34)", lo=0.0, lo_open=True
+    )
+    restarts: int = param(5, "-", "restarts of the improvement phase (the best one is kept)", lo=1, hi=20)
+    max_iterations: int = param(
+        90, "-", "largest number of repetitions of one restart, exploration included", lo=3
+    )
+    tol_deg: float = param(
+        0.1, "deg", "stop when the mean trajectory moves less than this (RMSE) in one iteration", lo=0.0
+    )
+    cov_reg_deg: float = param(
+        0.05, "deg", "added to the weights' std (Σ_ω + ε²I) so Σ_ω stays positive definite", lo=0.0
+    )
+    start_std_deg: float = param(
+        0.2, "deg", "std of the start-pose observation the ProMP is conditioned on", lo=1e-3
+    )
+    lift_s: float = param(
+        3.5, "s", "lifting phase of the raise-arm task (then lowering back)", lo=0.5, hi=20.0
+    )
+    lower_s: float = param(3.5, "s", "lowering phase (the lift played backwards)", lo=0.5, hi=20.0)
+    joints: tuple[int, ...] = param((1, 2, 4), "-", "joints the task moves (1-5); the others hold the start")
+    grid: int = param(100, "-", "samples of a lift the weights are fitted on", lo=10, hi=2000)
+    q_weight: tuple[float, ...] = param(
+        (0.1, 0.1, 0.1),
+        "1/rad²",
+        "Q of the cost (33), per task joint: sets the cost's scale against λ_p (docs/passive.md)",
+        lo=0.0,
+    )
+    eval_repetitions: int = param(
+        2, "-", "repetitions of the original and of the final assistance that measure Figure 20", lo=1
+    )
+    demo_task: str = param("F", "-", "UE-ADL task of the demonstrations (F: forward reach)")
+    profiles_dir: str = param("sessions/patients", "-", "folder of patient profiles (<ID>.json)")
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The CAN backend (exoapp/backends/can, docs/can.md): buses, devices, ranges, fault limits."""
+
+    bus0: CanBusConfig = field(default_factory=CanBusConfig)
+    bus1: CanBusConfig = field(default_factory=CanBusConfig)
+    bus2: CanBusConfig = field(default_factory=CanBusConfig)
+    joint1: CanDeviceConfig = field(default_factory=CanDeviceConfig)
+    joint2: CanDeviceConfig = field(default_factory=CanDeviceConfig)
+    joint3: CanDeviceConfig = field(default_factory=CanDeviceConfig)
+    joint4: CanDeviceConfig = field(default_factory=CanDeviceConfig)
+    joint5: CanDeviceConfig = field(default_factory=CanDeviceConfig)
+    sensor_node: CanDeviceConfig = field(default_factory=CanDeviceConfig)
+    ak80_64: MitRangeConfig = field(default_factory=MitRangeConfig)
+    joint_module: JointModuleRangeConfig = field(default_factory=JointModuleRangeConfig)
+    miss_limit: int = param(
+        3, "-", "consecutive missed replies of one device that are a fault (safe stop)", lo=1, hi=100
+    )
+    temp_max_C: float = param(80.0, "°C", "drive temperature that is a fault (safe stop)", lo=20, hi=120)
+    jump_rad: float = param(
+        0.05, "rad", "a motor position moving more than this in one tick is implausible", lo=1e-3, hi=1.0
+    )
+    load_limit: float = param(
+        0.8, "-", "largest worst-case (stuffed) bus load accepted at startup", lo=0.1, hi=1.0
+    )
+    damping_Nms_rad: float = param(
+        2.0, "N·m·s/rad", "drive damping Kd while stopping (DAMPING mode)", lo=0, hi=5
+    )
+    emulate: bool = param(False, "-", "run the device emulators (PyBullet) on the virtual interface")
+    enable_without_prompt: bool = param(
+        False, "-", "enable the motors without asking the operator (--yes; CI with --emulate)"
+    )
+    log_format: str = param("blf", "-", "traffic log beside the recording: blf or asc")
+    lockstep_timeout_s: float = param(
+        5.0, "s", "--fast with --emulate: wall time to wait for the emulator's tick", lo=0.1, hi=60
+    )
+    drive_timeout_s: float = param(
+        0.05, "s", "emulated drives zero their torque after this long without a command", lo=1e-3, hi=1.0
+    )
+
+
+@dataclass(frozen=True)
 class AppConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -285,6 +467,10 @@ class AppConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    passive: PassiveConfig = field(default_factory=PassiveConfig)
+    can: CanConfig = field(default_factory=CanConfig)
 
     def check(self, source: str = "") -> None:
         """Cross-field checks: limits only tighten the robot's own (Tables 2 and 3)."""

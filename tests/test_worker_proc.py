@@ -99,3 +99,27 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
     assert m["tracking_rmse_deg"][1] < 3.0
     sig = readers.signals_numpy(path, ["t", "qd_d_2"])
     assert np.abs(sig["qd_d_2"][(sig["t"] > 1.0) & (sig["t"] < 2.5)]).max() > 0.05  # it moved
+
+
+def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:
+    weights = Path(__file__).resolve().parents[1] / "weights" / "detector.safetensors"
+    if not weights.is_file():
+        pytest.skip("no detector weights shipped")
+    path = run_session(
+        RunOptions(
+            mode="hold",
+            scenario="tremor",  # type: ignore[arg-type]
+            duration_s=4.0,
+            realtime=True,
+            sessions_dir=tmp_path / "s",
+            overrides={"detector": {"enabled": True, "weights": str(weights)}},
+        )
+    )
+    s = readers.read_summary(path)
+    assert s["stopped_by"] == "end of session", s.get("safety_events")
+    sig = readers.signals_numpy(path, ["t", "anomaly_score", "w"])
+    late = sig["t"] > 1.0
+    assert np.count_nonzero(np.diff(sig["anomaly_score"][late])) >= 20  # fresh scores keep arriving
+    assert np.all(np.isfinite(sig["anomaly_score"])) and np.abs(sig["anomaly_score"][late]).max() > 0.0
+    events = [e["kind"] for e in readers.read_events(path)]
+    assert "detector-watch.failed" not in events and "detector.failed" not in events

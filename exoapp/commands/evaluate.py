@@ -30,6 +30,9 @@ def tracking(
     period: Annotated[float | None, typer.Option(help="period of the sinusoid (s)")] = None,
     config: Annotated[Path | None, typer.Option(help="config TOML (docs/config.md)")] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
+    backend: Annotated[
+        str, typer.Option(help="sim (PyBullet) or can (its [can] table in --config, docs/can.md)")
+    ] = "sim",
 ) -> None:
     """Track a sinusoid on all five joints with no patient, with and without the calibrated
     friction compensation (same seed); print the per-joint RMSE next to the paper's."""
@@ -52,6 +55,7 @@ def tracking(
             duration_s=DEFAULT_DURATION_S if duration is None else duration,
             track=track,
             config=config,
+            backend=backend,
         )
         with session_bars(quiet or as_json) as bar:
             result = run_tracking(opts, progress=bar)

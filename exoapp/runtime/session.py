@@ -54,6 +54,13 @@ class RunOptions:
     mode_options: dict[str, Any] = field(default_factory=dict)
     overrides: dict[str, Any] = field(default_factory=dict)  # config overrides, nested dict
     faults: list[Fault] = field(default_factory=list)  # injected sensor faults (tests, reliability)
+    # CAN backend (docs/can.md): override can.bus*.interface / channel, run the emulator, and
+    # the operator's confirmation before the motors are enabled (--yes).
+    can_interface: str | None = None
+    can_channel: str | None = None
+    emulate: bool = False
+    confirm_enable: bool = False
+    can_faults: list[Any] = field(default_factory=list)  # emulator frame faults (CanFault)
 
 
 Progress = Callable[[float, float], None]  # (control time s, duration s)
@@ -118,10 +125,11 @@ def open_backend(
         world = scenario.make_world(cfg, np.random.default_rng(rng_seed + 1))
         sim = SimBackend(cfg, world=world, q0=q0, seed=rng_seed)
         return FaultyBackend(sim, opts.faults) if opts.faults else sim
-    raise ExoappError(
-        f"backend {opts.backend!r} is not available",
-        hint="use --backend sim (the CAN backend has its own issue)",
-    )
+    if opts.backend == "can":
+        from exoapp.backends.can.session import open_for_session
+
+        return open_for_session(opts, cfg, scenario, rng_seed, q0)
+    raise ExoappError(f"backend {opts.backend!r} is not available", hint="use --backend sim or can")
 
 
 def load_friction(cfg: AppConfig) -> FrictionModel | None:
@@ -169,6 +177,12 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
         rerun_signal_rate_hz=cfg.recorder.rerun_rate_hz,
         q_limits_rad=(limits.q_min, limits.q_max),
     )
+    live_detector = None
+    proc_detector: Any = None
+    if cfg.detector.enabled:  # detector (issue 7): load the weights before anything is written
+        from exoapp.detect.live import from_config as _live_detector
+
+        live_detector = _live_detector(cfg)
     with open_backend(opts, cfg, scenario, opts.seed, q0) as backend:
         recorder = RecorderProcess(
             capacity=int(cfg.recorder.ring_s * cfg.loop.rate_hz),
@@ -176,6 +190,9 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             flush_s=cfg.recorder.flush_period_s,
             create_kwargs=create_kwargs,
         )
+        attach = getattr(backend, "attach_session", None)
+        if attach is not None:  # the CAN backend writes its traffic log beside the recording
+            attach(recorder.path)
         status = "aborted"
         extra: dict[str, Any] = {}
         errors: list[BaseException] = []
@@ -201,6 +218,13 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             holder["loop"] = loop
             loop.rt_priority = cfg.loop.rt_priority
             loop.overrun_burst = cfg.loop.overrun_burst
+            if live_detector is not None:  # detector: push() in the tick, scoring as a worker
+                if opts.realtime:  # score in a worker process: torch in a thread holds the GIL
+                    from exoapp.detect.process import ProcessLiveDetector
+
+                    live_detector = proc_detector = ProcessLiveDetector(cfg, events)
+                loop.detector = live_detector
+                loop.add_worker(live_detector.worker)
             backend.enable()
             ctx = ModeContext(
                 cfg=cfg,
@@ -217,6 +241,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 set_controller=loop.set_controller,
                 in_control=lambda: safety.state <= State.CLAMPED,
                 realtime=opts.realtime,
+                detector=live_detector,
             )
             mode.enter(ctx)
 
@@ -278,6 +303,8 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             extra = {"error": f"{type(e).__name__}: {e}"}
             raise
         finally:
+            if proc_detector is not None:
+                proc_detector.close()
             recorder.close(extra, status=status)
         if errors:
             raise errors[0]
