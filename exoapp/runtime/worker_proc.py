@@ -216,6 +216,7 @@ def _serve(conn: Connection, args: tuple[Any, ...]) -> None:
         return
     conn.send(("ready", None))
     local_in = inbox.empty_like()
+    local_out = outbox.empty_like()
     seq = -1
     nxt = time.perf_counter()
     try:
@@ -230,11 +231,14 @@ def _serve(conn: Connection, args: tuple[Any, ...]) -> None:
             if got is not None:
                 seq = got
             if seq >= 0:  # nothing to work on before the first tick wrote the inbox
+                # Compute into a private copy, then publish in one short write: a write held open
+                # for the whole step (milliseconds of torch) would leave the tick reading an odd
+                # sequence number most of the time, and a slow step all of the time.
+                obj.step(local_in, local_out)
                 out = outbox.begin()
-                try:
-                    obj.step(local_in, out)
-                finally:
-                    outbox.end()
+                for k, a in local_out.items():
+                    out[k][...] = a
+                outbox.end()
             nxt += period_s
             delay = nxt - time.perf_counter()
             if delay > 0:

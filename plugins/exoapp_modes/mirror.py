@@ -151,6 +151,9 @@ class MirrorPlanner:
         self._grid = (np.arange(self.n_past) - (self.n_past - 1)) / self.rate
         self._pred_t = np.arange(1, int(self.predictor.horizon) + 1) / self.rate
         self._plan_t = self.dt_plan * np.arange(1, self.n_knots + 1)
+        # One prediction now: torch's first call allocates and picks kernels (tens of ms), which
+        # must not land in the first planning period of the session.
+        self.predictor.predict(np.repeat(np.asarray(q0, dtype=float)[None, :], self.n_past, axis=0))
         self.inject = _parse_inject(o["inject"]) if o.get("inject") else None
 
     def _injected(self, t: float, mean: np.ndarray) -> np.ndarray:
