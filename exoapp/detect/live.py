@@ -43,18 +43,43 @@ class DetectorError(ExoappError):
     """The anomaly detector failed or produced a score that cannot be used."""
 
 
+class SampleAverager:
+    """The tick side of live scoring: sums this tick's 21 channels (q, q̇, θ, θ̇, τ_e) in place;
+    every ``k`` ticks ``add`` returns True and ``sample`` holds their mean until the next ``add``."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+        self._inv_k = 1.0 / k
+        self.sample = np.zeros(N_C)
+        a = self.sample
+        self._views = (a[0:5], a[5:10], a[10:13], a[13:16], a[16:21])
+        self._n = 0
+
+    def add(self, s: Any) -> bool:
+        vq, vqd, vth, vthd, vte = self._views
+        if self._n == 0:
+            self.sample.fill(0.0)  # the previous mean has been used
+        np.add(vq, s.q, out=vq)
+        np.add(vqd, s.qd, out=vqd)
+        np.add(vth, s.theta, out=vth)
+        np.add(vthd, s.thetad, out=vthd)
+        np.add(vte, s.tau_e, out=vte)
+        self._n += 1
+        if self._n < self.k:
+            return False
+        self.sample *= self._inv_k
+        self._n = 0
+        return True
+
+
 class LiveDetector:
     """Ring of window samples filled by ``push``; ``fn`` scores and publishes ``score``/``grad_tau_e``."""
 
     def __init__(self, scorer: Any, *, loop_rate_hz: float, rate_hz: float, with_grad: bool = True) -> None:
         self.scorer = scorer
         self.k = ticks_per_sample(loop_rate_hz, scorer.sample_rate_hz)
-        self._inv_k = 1.0 / self.k
         self.with_grad = with_grad
-        self._acc = np.zeros(N_C)
-        a = self._acc
-        self._views = (a[0:5], a[5:10], a[10:13], a[13:16], a[16:21])
-        self._n = 0  # ticks in the current block
+        self._avg = SampleAverager(self.k)
         self._ring = np.zeros((2 * L_S, N_C))
         self._count = 0  # samples written so far (the sequence counter)
         self._window = np.empty((L_S, N_C))  # the worker's copy
@@ -66,21 +91,10 @@ class LiveDetector:
     # ---------------------------------------------------------------- tick side
     def push(self, s: Any) -> None:
         """Add this tick's sensors (q, q̇, θ, θ̇, τ_e) to the current sample; cheap, no allocation."""
-        vq, vqd, vth, vthd, vte = self._views
-        np.add(vq, s.q, out=vq)
-        np.add(vqd, s.qd, out=vqd)
-        np.add(vth, s.theta, out=vth)
-        np.add(vthd, s.thetad, out=vthd)
-        np.add(vte, s.tau_e, out=vte)
-        self._n += 1
-        if self._n == self.k:
-            acc = self._acc
-            acc *= self._inv_k
+        if self._avg.add(s):
             h = self._count % L_S
-            self._ring[h] = acc
-            self._ring[h + L_S] = acc
-            acc.fill(0.0)
-            self._n = 0
+            self._ring[h] = self._avg.sample
+            self._ring[h + L_S] = self._avg.sample
             self._count += 1  # last: the worker's copy checks it
 
     # ---------------------------------------------------------------- worker side

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from exoapp.detect.live import DetectorError, load_scorer
+from exoapp.detect.live import DetectorError, SampleAverager, load_scorer
 from exoapp.detect.windows import L_S, N_C, ticks_per_sample
 from exoapp.modes.base import Worker
 
@@ -90,11 +90,7 @@ class ProcessLiveDetector:
             1.0 / d.rate_hz,
             log_event,
         )
-        self._inv_k = 1.0 / self.k
-        self._acc = np.zeros(N_C)
-        a = self._acc
-        self._views = (a[0:5], a[5:10], a[10:13], a[13:16], a[16:21])
-        self._n = 0
+        self._avg = SampleAverager(self.k)
         self._count = 0
         self._ring = self.proc.inbox.fields["ring"]
         self._ctr = self.proc.inbox.fields["count"]
@@ -108,25 +104,14 @@ class ProcessLiveDetector:
         self.worker = Worker("detector-watch", 0.1, self._watch)
 
     def push(self, s: Any) -> None:
-        vq, vqd, vth, vthd, vte = self._views
-        np.add(vq, s.q, out=vq)
-        np.add(vqd, s.qd, out=vqd)
-        np.add(vth, s.theta, out=vth)
-        np.add(vthd, s.thetad, out=vthd)
-        np.add(vte, s.tau_e, out=vte)
-        self._n += 1
-        if self._n == self.k:
-            acc = self._acc
-            acc *= self._inv_k
+        if self._avg.add(s):
             h = self._count % L_S
             self.proc.inbox.begin()
-            self._ring[h] = acc
-            self._ring[h + L_S] = acc
+            self._ring[h] = self._avg.sample
+            self._ring[h + L_S] = self._avg.sample
             self._count += 1
             self._ctr[0] = self._count
             self.proc.inbox.end()
-            acc.fill(0.0)
-            self._n = 0
             got = self.proc.outbox.read_into(self._out, self._seq)  # once per sample: cheap
             if got is not None:
                 self._seq = got

@@ -281,6 +281,16 @@ def _mailboxes(n_knots: int) -> tuple[dict[str, tuple[int, ...]], dict[str, tupl
     return inbox, outbox
 
 
+def _excursion(
+    q: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: np.ndarray, worst: np.ndarray
+) -> None:
+    """worst = max(worst, q - hi, lo - q), element-wise, in place (a, b: scratch)."""
+    np.subtract(q, hi, out=a)
+    np.subtract(lo, q, out=b)
+    np.maximum(a, b, out=a)
+    np.maximum(worst, a, out=worst)
+
+
 class MirrorMode(Mode):
     name = "mirror"
     summary = "active mirroring: follow the healthy arm's predicted, tuned and refined intention"
@@ -346,6 +356,7 @@ class MirrorMode(Mode):
         self.n_all = 0
         self.exc_max = np.zeros(5)  # worst robot excursion beyond the session constraints (rad)
         self.exc_cmd_max = np.zeros(5)  # the same for the commanded q_d
+        self._a5, self._b5 = np.zeros(5), np.zeros(5)  # scratch: the tick allocates nothing
         self.jumps = 0
         self._qh = np.zeros(5)
         how = str(o.get("planner", "auto"))
@@ -438,10 +449,8 @@ class MirrorMode(Mode):
             self.planner.refiner.sample(t, ref)
         ref.q_r[:] = self.q_r_now
         if self.in_control():
-            over = np.maximum(sensors.q - self.q_max, self.q_min - sensors.q)
-            np.maximum(self.exc_max, over, out=self.exc_max)
-            over = np.maximum(ref.q_d - self.q_max, self.q_min - ref.q_d)
-            np.maximum(self.exc_cmd_max, over, out=self.exc_cmd_max)
+            _excursion(sensors.q, self.q_min, self.q_max, self._a5, self._b5, self.exc_max)
+            _excursion(ref.q_d, self.q_min, self.q_max, self._a5, self._b5, self.exc_cmd_max)
 
     def _exchange(self, t: float) -> None:
         """Process planner: finish this tick's inbox write, take a new plan if there is one."""
