@@ -384,6 +384,10 @@ def run_bench(
         say(f"memory over a {memory_s:.0f} s session (--fast)")
         _, samples = session_run(mode, memory_s, False, root / "mem", sample_memory=True, work=work)
         out["memory"] = {"session_s": memory_s, **memory_figures(samples, memory_s)}
+        say(f"report of that {memory_s:.0f} s session")
+        from exoapp.report.bench import time_report
+
+        out["report"] = time_report(next((root / "mem").iterdir()))
     out["targets"] = targets(out)
     return out
 
@@ -417,6 +421,10 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
         "predictor_p99_us_max_10000": t(c["predictor_32_samples"]["p99_us"], 10000.0),
         "detector_p99_us_max_10000": t(c["detector_score"]["p99_us"], 10000.0),
         "fast_rtf_without_models_min_10": t(r["fast"]["realtime_factor_without_models"], 10.0, less=False),
+        "report_10min_build_s_max_10": t(
+            (r.get("report") or {}).get("build_s") if (r.get("report") or {}).get("session_s", 0) >= 600 else None,
+            10.0,
+        ),
         "memory_flat": {
             "value": r["memory"]["growth_MB_per_min"],
             "target": "flat (< 1 MB/min)",
@@ -484,6 +492,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         if m["peak_rss_MB"] is not None
         else "memory: n/a"
     )
+    rep = r.get("report")
+    if rep:
+        lines.append(
+            f"report of that session: built in {rep['build_s']:.2f} s ({rep['ticks']} ticks, "
+            f"{rep['figures']} figures)"
+        )
     lines.append("")
     lines.append("targets")
     for k, v in r["targets"].items():

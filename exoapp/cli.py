@@ -277,11 +277,26 @@ def sessions_cmd(
 
 
 @app.command()
-def view(session: Annotated[Path, typer.Argument(help="a session folder")]) -> None:
+def view(
+    session: Annotated[Path, typer.Argument(help="a session folder")],
+    layout: Annotated[bool, typer.Option(help="print the viewer's layout (views and tabs) instead")] = False,
+) -> None:
     """Open a session's recording.rrd in the Rerun viewer (or print the command that does)."""
     rrd = session / "recording.rrd" if session.is_dir() else session
     if not rrd.exists():
         _fail(ExoappError(f"{rrd}: no recording", hint="is this a session folder?"))
+    if layout:
+        from exoapp.report.view import blueprint_views
+
+        try:
+            views, containers = blueprint_views(rrd)
+        except ExoappError as e:
+            _fail(e)
+            return
+        for v in views:
+            typer.echo(f"{v.kind:<11} {v.name:<28} {v.origin}")
+        typer.echo(f"groups: {', '.join(containers)}")
+        return
     viewer = shutil.which("rerun")
     cmd = [viewer or "rerun", str(rrd)]
     if viewer is None or not sys.stdout.isatty():
@@ -308,7 +323,10 @@ app.add_typer(calibrate_app, name="calibrate")
 app.add_typer(eval_app, name="eval")
 app.add_typer(train_app, name="train")
 app.add_typer(can_app, name="can")
-app.command("patients")(exoapp.commands.passive.patients_cmd)
+from exoapp.commands.report import patients_app, report_cmd  # noqa: E402
+
+app.add_typer(patients_app, name="patients")
+app.command("report")(report_cmd)
 
 
 def main() -> None:  # pragma: no cover

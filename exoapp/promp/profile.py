@@ -2,7 +2,7 @@
 
 The paper's clinical trial trains each patient daily for 14 days; a profile carries one patient
 from a session to the next. It lives at ``<passive.profiles_dir>/<ID>.json`` (default
-``sessions/patients/``) and holds
+``patients/`` in the run's sessions root, :func:`profiles_root`) and holds
 
 * the individualization's full state (:class:`exoapp.promp.individualize.Individualizer`: the
   demonstrations' distribution, every collected weight vector and its cost, the current or learned
@@ -44,6 +44,20 @@ def check_id(patient_id: str) -> str:
     return patient_id
 
 
+DEFAULT_DIR = "sessions/patients"  # passive.profiles_dir's default: "patients/ in the sessions root"
+
+
+def profiles_root(profiles_dir: Path | str, sessions_dir: Path | str | None) -> Path:
+    """The folder of the profiles: ``passive.profiles_dir`` when it names one (anything but its
+    default or empty); else ``patients/`` inside the sessions root the run records into
+    (``exoapp run --sessions DIR``, ``exoapp patients --sessions DIR``), so that a run and the
+    listing agree wherever DIR is, and not on the working folder. Without a sessions root, the
+    default sessions root ``sessions``."""
+    if str(profiles_dir) not in ("", DEFAULT_DIR):
+        return Path(profiles_dir)
+    return Path("sessions" if sessions_dir is None else sessions_dir) / "patients"
+
+
 def profile_path(root: Path | str, patient_id: str) -> Path:
     return Path(root) / f"{check_id(patient_id)}.json"
 
@@ -57,6 +71,8 @@ class PatientProfile:
     sessions: list[dict[str, Any]] = field(default_factory=list)
     created: str = ""
     updated: str = ""
+    # The therapist's assessments (exoapp patients score): {"date", "fma", "tone", "note"}, by date.
+    clinical: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> bytes:
         d = {
@@ -67,6 +83,7 @@ class PatientProfile:
             "segments_m": self.segments_m,
             "score_scale": self.score_scale,
             "sessions": self.sessions,
+            "clinical": self.clinical,
             "state": self.state,
         }
         return json.dumps(d, indent=1, allow_nan=False).encode()
@@ -74,6 +91,7 @@ class PatientProfile:
     def save(self, root: Path | str) -> Path:
         """Write atomically (module docstring) and return the path."""
         path = profile_path(root, self.patient_id)
+        self._merge_clinical(root)
         try:
             atomic_write_bytes(path, self.to_json())
         except OSError as e:
@@ -82,6 +100,19 @@ class PatientProfile:
                 hint="check the disk and the folder's permissions; the previous profile is intact",
             ) from None
         return path
+
+    def _merge_clinical(self, root: Path | str) -> None:
+        """Keep scores entered on disk since this profile was loaded (a therapist may enter one
+        while a session runs; the session's save at its end must not drop it)."""
+        try:
+            on_disk = PatientProfile.load(root, self.patient_id).clinical
+        except ProfileError:
+            return
+        key = lambda r: json.dumps(r, sort_keys=True)  # noqa: E731
+        have = {key(r) for r in self.clinical}
+        extra = [r for r in on_disk if key(r) not in have]
+        if extra:
+            self.clinical = sorted([*self.clinical, *extra], key=lambda r: str(r.get("date")))
 
     @classmethod
     def load(cls, root: Path | str, patient_id: str) -> PatientProfile:
@@ -108,7 +139,61 @@ class PatientProfile:
             sessions=list(d.get("sessions") or []),
             created=str(d.get("created", "")),
             updated=str(d.get("updated", "")),
+            clinical=_clinical(d.get("clinical"), path),
         )
+
+
+FMA_MAX = 66  # the upper-limb part of the Fugl-Meyer assessment
+TONE_GRADES = (0.0, 1.0, 1.5, 2.0, 3.0, 4.0)  # the paper's Table 10 scale; grade 1+ is 1.5
+
+
+def check_score(fma: float | None, tone: float | None) -> None:
+    if fma is None and tone is None:
+        raise ProfileError("no score given", hint="give --fma, --tone or both")
+    if fma is not None and not (0 <= fma <= FMA_MAX and float(fma).is_integer()):
+        raise ProfileError(f"Fugl-Meyer score {fma}: expected a whole number of points from 0 to {FMA_MAX}")
+    if tone is not None and tone not in TONE_GRADES:
+        raise ProfileError(
+            f"muscle-tone grade {tone}: expected one of 0, 1, 1.5, 2, 3, 4",
+            hint="enter grade 1+ as 1.5 (the paper's Table 10)",
+        )
+
+
+def _clinical(rows: Any, path: Path) -> list[dict[str, Any]]:
+    if rows is None:
+        return []
+    bad = ProfileError(f"the profile {path} has damaged clinical scores", hint="restore it from a backup")
+    if not isinstance(rows, list):
+        raise bad
+    out = []
+    for r in rows:
+        if not isinstance(r, dict) or not isinstance(r.get("date"), str):
+            raise bad
+        try:
+            check_score(r.get("fma"), r.get("tone"))
+        except (ProfileError, TypeError):
+            raise bad from None
+        out.append(dict(r))
+    return out
+
+
+def add_clinical_score(
+    root: Path | str, patient_id: str, date: str, fma: float | None, tone: float | None, note: str = ""
+) -> PatientProfile:
+    """Record one assessment in the patient's profile (created if new), written atomically."""
+    check_score(fma, tone)
+    try:
+        prof = PatientProfile.load(root, patient_id)
+    except ProfileError as e:
+        if "no profile" not in e.message:
+            raise
+        prof = PatientProfile(patient_id, created=date)
+    row: dict[str, Any] = {"date": date, "fma": None if fma is None else int(fma), "tone": tone}
+    if note:
+        row["note"] = note
+    prof.clinical = sorted([*prof.clinical, row], key=lambda r: r["date"])
+    prof.save(root)
+    return prof
 
 
 def list_profiles(root: Path | str) -> list[dict[str, Any]]:

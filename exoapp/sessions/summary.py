@@ -135,6 +135,10 @@ class SummaryAccumulator:
         self._tau_sq = np.zeros(5)
         self._tau_n = np.zeros(5, dtype=np.int64)
         self._rom_max = np.zeros(5)
+        self._q_lo = np.full(5, np.inf)  # range of motion reached while the mode is in control
+        self._q_hi = np.full(5, -np.inf)
+        self._w_sum = 0.0
+        self._w_n = 0
         self._score_sum = 0.0
         self._score_n = 0
         self._late = LogHistogram()
@@ -170,6 +174,11 @@ class SummaryAccumulator:
         ok = np.isfinite(err) & active[:, None]
         self._err_sq += np.sum(np.where(ok, err, 0.0) ** 2, axis=0)
         self._err_n += np.sum(ok, axis=0)
+        qa = np.where(np.isfinite(q) & active[:, None], q, np.nan)
+        if active.any():
+            with np.errstate(invalid="ignore"):
+                self._q_lo = np.fmin(self._q_lo, np.fmin.reduce(qa, axis=0))
+                self._q_hi = np.fmax(self._q_hi, np.fmax.reduce(qa, axis=0))
         tau = rows[:, SLICES["tau_e"]]
         ok = np.isfinite(tau)
         self._tau_sq += np.sum(np.where(ok, tau, 0.0) ** 2, axis=0)
@@ -183,6 +192,10 @@ class SummaryAccumulator:
         ok = np.isfinite(score)
         self._score_sum += float(np.sum(score[ok]))
         self._score_n += int(np.sum(ok))
+        w = _col(rows, "w")
+        ok = np.isfinite(w) & active
+        self._w_sum += float(np.sum(w[ok]))
+        self._w_n += int(np.sum(ok))
         self.missed += int(np.count_nonzero(_col(rows, "overrun")))
         self.label_anomaly_ticks += int(np.count_nonzero(_col(rows, "label_anomaly")))
         self._late.add(_col(rows, "late_s"))
@@ -243,6 +256,14 @@ class SummaryAccumulator:
             "rom_violation_max_deg": rom,
             "tau_e_rms_Nm": rms(self._tau_sq, self._tau_n),
             "anomaly_score_mean": _finite(self._score_sum / self._score_n) if self._score_n else None,
+            "w_mean": _finite(self._w_sum / self._w_n) if self._w_n else None,
+            "rom_limits_deg": None
+            if self._limits is None
+            else {"min": _finite_list(np.degrees(self._limits[0])), "max": _finite_list(np.degrees(self._limits[1]))},
+            "rom_reached_deg": {
+                "min": _finite_list(np.degrees(self._q_lo)),
+                "max": _finite_list(np.degrees(self._q_hi)),
+            },
             "label_anomaly_fraction": self.label_anomaly_ticks / self.ticks if self.ticks else None,
             "events": self.events,
             "events_by_kind": dict(sorted(self.events_by_kind.items())),

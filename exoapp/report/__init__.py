@@ -1,0 +1,1 @@
+"""Session reports and patient progress for the therapist (docs/reports.md)."""
