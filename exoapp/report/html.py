@@ -70,7 +70,8 @@ class Page:
             cells = []
             for c in row:
                 num = isinstance(c, (int, float)) and not isinstance(c, bool)
-                cells.append(f'<td class="num">{esc(fmt(c))}</td>' if num else f"<td>{esc(c)}</td>")
+                text = str(c) if isinstance(c, int) else fmt(c)
+                cells.append(f'<td class="num">{esc(text)}</td>' if num else f"<td>{esc(c)}</td>")
             out.append("<tr>" + "".join(cells) + "</tr>")
         out.append("</tbody></table>")
         self.parts.append("".join(out))

@@ -57,9 +57,28 @@ def shade(ax: Any, intervals: list[tuple[float, float]], colour: str, label: str
         ax.axvspan(a, b, color=colour, alpha=0.25, lw=0, label=label if i == 0 else None)
 
 
-def figure(rows: int = 1, cols: int = 1, height: float = 2.2, width: float = 10.0, **kw: Any) -> tuple[Figure, Any]:
-    fig = Figure(figsize=(width, height * rows), dpi=DPI, layout="constrained")
+def figure(
+    rows: int = 1,
+    cols: int = 1,
+    height: float = 2.2,
+    width: float = 10.0,
+    left: float = 0.9,
+    top: float = 0.4,
+    bottom: float = 0.5,
+    right: float = 0.25,
+    **kw: Any,
+) -> tuple[Figure, Any]:
+    """A figure of ``rows`` × ``cols`` axes, ``height`` inches a row; margins in inches.
+
+    Fixed margins, not matplotlib's constrained layout: that layout draws every figure once more
+    to measure it, which was half of a report's build time."""
+    h = height * rows
+    fig = Figure(figsize=(width, h), dpi=DPI)
     axes = fig.subplots(rows, cols, squeeze=False, **kw)
+    fig.subplots_adjust(
+        left=left / width, right=1 - right / width, top=1 - top / h, bottom=bottom / h,
+        hspace=0.25 if kw.get("sharex") else 0.45, wspace=0.22,
+    )
     return fig, axes
 
 

@@ -22,7 +22,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable
-from datetime import datetime
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -44,10 +44,12 @@ def _mean(xs: Any) -> float | None:
 
 
 def _when(s: str | None) -> datetime | None:
+    """A session's start or an assessment's date on one time axis (a bare date is 00:00 UTC)."""
     try:
-        return datetime.fromisoformat(str(s)) if s else None
+        d = datetime.fromisoformat(str(s)) if s else None
     except ValueError:
         return None
+    return d.replace(tzinfo=timezone.utc) if d is not None and d.tzinfo is None else d
 
 
 def session_row(session: Path, summary: dict[str, Any]) -> dict[str, Any]:
@@ -88,7 +90,7 @@ def patient_sessions(root: Path, patient: str) -> list[tuple[Path, dict[str, Any
 
 
 def _fig(rows: list[dict[str, Any]], clinical: list[dict[str, Any]], path: Path) -> Path:
-    fig, axes = plots.figure(6, 1, height=1.6, width=10.0, sharex=True)
+    fig, axes = plots.figure(6, 1, height=1.6, width=10.0, bottom=1.0, right=0.8, sharex=True)
     x = [_when(r["created"]) for r in rows]
     labels = {
         "cost": "cost S",
@@ -132,7 +134,7 @@ def _fig(rows: list[dict[str, Any]], clinical: list[dict[str, Any]], path: Path)
                 ha="center", va="center", transform=ax.transAxes, color=plots.GREY, fontsize=8)
     ax.grid(alpha=0.3)
     axes[0, 0].set_title("Progress over the course of training")
-    fig.autofmt_xdate()
+    fig.autofmt_xdate(bottom=1.0 / fig.get_figheight())
     return plots.save(fig, path)
 
 

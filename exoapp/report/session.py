@@ -141,7 +141,7 @@ def _fig_rom(d: _Data, path: Path) -> Path:
         if lo_r is not None and hi_r is not None:
             ax.barh(y, max(hi_r - lo_r, 0.3), left=lo_r, height=0.4, color=plots.MEASURED,
                     label="reached" if j == 0 else None)
-            ax.text(hi_r + 2, y, f"{lo_r:.0f}° to {hi_r:.0f}°", va="center", fontsize=8)
+            ax.text(hi_r + 2, y, f"{round(lo_r)}° to {round(hi_r)}°", va="center", fontsize=8)
     ax.set_yticks(range(N_JOINTS), [f"joint {N_JOINTS - i}" for i in range(N_JOINTS)])
     ax.set_xlabel("joint angle (deg)")
     ax.set_title("Range of motion reached while the robot was in control")
@@ -215,7 +215,7 @@ def _safety_events(d: _Data) -> list[dict[str, Any]]:
 
 
 def _fig_safety(d: _Data, path: Path) -> Path:
-    fig, ax = plots.figure(1, 1, height=2.2)
+    fig, ax = plots.figure(1, 1, height=2.2, left=1.3)
     ax = ax[0, 0]
     t, st = plots.envelope(d.t, d.safety.astype(np.float64))
     ax.step(t, st, where="post", color=plots.MEASURED, lw=1.0)
@@ -266,7 +266,7 @@ def _passive_lifts(d: _Data, ps: dict[str, Any]) -> tuple[list[dict[str, Any]], 
 
 def _fig_passive(d: _Data, ps: dict[str, Any], dist_path: Path, cost_path: Path) -> list[Path]:
     rows, tl, lifts, joints = _passive_lifts(d, ps)
-    fig, axes = plots.figure(1, len(joints), height=3.2, width=11.0)
+    fig, axes = plots.figure(1, len(joints), height=3.4, width=11.0, top=0.75, bottom=0.55)
     cmap = plots.colormap("viridis")
     n = max(len(rows), 1)
     best = int(np.argmin([r["cost"] for r in rows])) if rows else -1
@@ -363,7 +363,7 @@ def _key_table(page: Page, key: dict[str, Any]) -> None:
     rom = key.get("rom_reached_deg") or {}
     lo, hi = rom.get("min") or [], rom.get("max") or []
     rom_txt = ", ".join(
-        f"{fmt(a, '.0f')} to {fmt(b, '.0f')}" for a, b in zip(lo, hi)
+        f"{fmt(a if a is None else round(a), 'd')} to {fmt(b if b is None else round(b), 'd')}" for a, b in zip(lo, hi)
     ) if lo and hi else "–"
     status = str(key.get("status"))
     if key.get("stopped_by"):
