@@ -299,3 +299,16 @@ def test_the_viewer_layout_shows_robot_joints_score_and_events(tmp_path: Path) -
         assert f"joint {i}" in groups
     r = runner.invoke(app, ["view", str(s), "--layout"])
     assert r.exit_code == 0 and "robot" in r.output and "joint 3" in r.output
+
+
+def test_passive_and_mirror_sessions_get_their_own_figures(patient: tuple[Path, Path], tmp_path: Path) -> None:
+    sessions, _ = patient
+    first = sorted(d for d in sessions.iterdir() if (d / "summary.json").exists())[0]
+    rep = build_session_report(first, tmp_path / "passive")
+    assert rep.figures[-2:] == ["passive_assistance.png", "passive_cost.png"]
+    key = json.loads((tmp_path / "passive" / "report.json").read_text())["key"]
+    assert key["patient"] == "P001" and key["passive_repetitions"] >= 3
+    m = _run(tmp_path / "m", "mirror", "mirror-ueadl", 3.0, mode_options={"predictor": "forward"})
+    rep = build_session_report(m, tmp_path / "mirror")
+    assert rep.figures[-1] == "mirror.png"
+    assert "RMSE against the mirrored intention" in rep.path.read_text()
