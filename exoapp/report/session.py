@@ -317,6 +317,24 @@ def _fig_passive(d: _Data, ps: dict[str, Any], dist_path: Path, cost_path: Path)
     return out
 
 
+# The figures every session gets, in page order: file, drawing, heading, anchor, caption, alt text.
+SECTIONS: tuple[tuple[str, Callable[[_Data, Path], Path], str, str, str, str], ...] = (
+    ("rom.png", _fig_rom, "Range of motion", "rom",
+     "Grey: the robot's range (Table 3). Dashed: the range prescribed for this session. "
+     "Blue: what the patient reached while the robot was in control.", "range of motion per joint"),
+    ("joints.png", _fig_joints, "Joint angles", "joints",
+     "Measured q against the desired q_d (after refinement) and the mode's reference q_r. "
+     "Red shading: the safety layer stopped the motion and held the arm.", "joint angles"),
+    ("torque.png", _fig_torque, "Interaction torque", "torque",
+     "The torque between the patient's arm and the robot; orange: scenario events.", "interaction torque"),
+    ("anomaly.png", _fig_anomaly, "Anomaly score and w(s)", "anomaly",
+     "Top: the anomaly score s. Bottom: the impedance weighting w(s) it sets (lower: more compliant). "
+     "Orange: scenario events; blue: the detector stepped in (w below λ₂).", "anomaly score and w"),
+    ("safety.png", _fig_safety, "Safety events", "safety",
+     "The safety layer's state over the session, each safety event a red line.", "safety state"),
+)
+
+
 # --- the page -----------------------------------------------------------------------------------
 
 
@@ -426,30 +444,12 @@ def _write(d: _Data, out: Path, progress: Callable[[str], None] | None) -> tuple
         figs.append(file)
         page.figure(file, caption, alt)
 
-    say("range of motion")
-    _fig_rom(d, out / "rom.png")
-    page.heading("Range of motion", "rom")
-    add("rom.png", "Grey: the robot's range (Table 3). Dashed: the range prescribed for this session. "
-        "Blue: what the patient reached while the robot was in control.", "range of motion per joint")
-    say("joints")
-    _fig_joints(d, out / "joints.png")
-    page.heading("Joint angles", "joints")
-    add("joints.png", "Measured q against the desired q_d (after refinement) and the mode's reference q_r. "
-        "Red shading: the safety layer stopped the motion and held the arm.", "joint angles")
-    say("interaction torque")
-    _fig_torque(d, out / "torque.png")
-    page.heading("Interaction torque", "torque")
-    add("torque.png", "The torque between the patient's arm and the robot; orange: scenario events.", "interaction torque")
-    say("anomaly score")
-    _fig_anomaly(d, out / "anomaly.png")
-    page.heading("Anomaly score and w(s)", "anomaly")
-    add("anomaly.png", "Top: the anomaly score s. Bottom: the impedance weighting w(s) it sets (lower: more "
-        "compliant). Orange: scenario events; blue: the detector stepped in (w below λ₂).", "anomaly score and w")
-    say("safety")
-    _fig_safety(d, out / "safety.png")
-    page.heading("Safety events", "safety")
-    add("safety.png", "The safety layer's state over the session, each safety event a red line.", "safety state")
-    _events_table(page, d)
+    for file, draw, heading, anchor, caption, alt in SECTIONS:
+        say(heading.lower())
+        draw(d, out / file)
+        page.heading(heading, anchor)
+        add(file, caption, alt)
+    _events_table(page, d)  # under the safety figure, the last of SECTIONS
     ps = d.mode_summary.get("passive")
     if isinstance(ps, dict):
         say("passive following")
