@@ -73,7 +73,9 @@ def test_summary_states_the_range_reached_while_in_control(conflict_session: Pat
     assert s["w_mean"] == pytest.approx(2.0)  # no detector: w(0) with the paper's λ, χ
 
 
-def test_session_report_states_the_summary_and_draws_every_figure(conflict_session: Path, tmp_path: Path) -> None:
+def test_session_report_states_the_summary_and_draws_every_figure(
+    conflict_session: Path, tmp_path: Path
+) -> None:
     from matplotlib.image import imread
 
     rep = build_session_report(conflict_session, tmp_path / "r")
@@ -105,7 +107,9 @@ def test_a_rebuilt_report_replaces_the_old_one_whole(conflict_session: Path, tmp
     assert [p.name for p in tmp_path.iterdir()] == ["r"]  # no temporary folder left
 
 
-def test_report_of_a_damaged_or_unclosed_session_is_one_clear_line(conflict_session: Path, tmp_path: Path) -> None:
+def test_report_of_a_damaged_or_unclosed_session_is_one_clear_line(
+    conflict_session: Path, tmp_path: Path
+) -> None:
     broken = tmp_path / "broken"
     shutil.copytree(conflict_session, broken)
     (broken / "summary.json").unlink()
@@ -141,14 +145,22 @@ window.addEventListener('load', () => {
   document.documentElement.setAttribute('data-figures', imgs.map(i => i.getAttribute('src') + ':' + (i.complete && i.naturalWidth > 0 ? 'ok' : 'broken')).join(' '));
   document.documentElement.setAttribute('data-errors', JSON.stringify(window.__errors));
 });
-</script>"""
+</script>"""  # noqa: E501
 
 
 def _render(exe: str, page: Path, shot: Path) -> tuple[str, str]:
-    flags = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0",
-             "--virtual-time-budget=5000", "--window-size=1200,2400"]
+    flags = [
+        exe,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--enable-logging=stderr",
+        "--v=0",
+        "--virtual-time-budget=5000",
+        "--window-size=1200,2400",
+    ]
     url = page.resolve().as_uri()
-    dom = subprocess.run([*flags, "--dump-dom", url], capture_output=True, text=True, timeout=120)
+    dom = subprocess.run([*flags, "--dump-dom", url], capture_output=True, text=True, timeout=120, check=True)
     subprocess.run([*flags, f"--screenshot={shot}", url], capture_output=True, timeout=120, check=True)
     return dom.stdout, dom.stderr
 
@@ -223,7 +235,7 @@ def test_progress_report_matches_the_sessions_summaries(patient: tuple[Path, Pat
     data = json.loads((tmp_path / "p" / "progress.json").read_text())
     dirs = sorted(d for d in sessions.iterdir() if (d / "summary.json").exists())
     assert [r["session"] for r in data["sessions"]] == [d.name for d in dirs] and len(dirs) == 3
-    for row, d in zip(data["sessions"], dirs):
+    for row, d in zip(data["sessions"], dirs, strict=False):
         s = json.loads((d / "summary.json").read_text())
         costs = [c["cost"] for c in s["mode_summary"]["passive"]["cycles"]]
         assert costs and row["cost"] == pytest.approx(np.mean(costs))
@@ -241,25 +253,59 @@ def test_progress_report_matches_the_sessions_summaries(patient: tuple[Path, Pat
     assert (tmp_path / "p" / "progress.png").stat().st_size > 20_000
 
 
-def test_the_cli_enters_scores_and_writes_the_progress_report(patient: tuple[Path, Path], tmp_path: Path) -> None:
+def test_the_cli_enters_scores_and_writes_the_progress_report(
+    patient: tuple[Path, Path], tmp_path: Path
+) -> None:
     sessions, profiles = patient
     prof = tmp_path / "patients"
     shutil.copytree(profiles, prof)
-    r = runner.invoke(app, ["patients", "score", "P001", "--fma", "30", "--tone", "1+", "--date", "2026-12-20",
-                            "--profiles", str(prof)])
+    r = runner.invoke(
+        app,
+        [
+            "patients",
+            "score",
+            "P001",
+            "--fma",
+            "30",
+            "--tone",
+            "1+",
+            "--date",
+            "2026-12-20",
+            "--profiles",
+            str(prof),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert PatientProfile.load(prof, "P001").clinical[-1] == {"date": "2026-12-20", "fma": 30, "tone": 1.5}
     before = (prof / "P001.json").read_bytes()
-    for bad, msg in ((["--fma", "67"], "0 to 66"), (["--tone", "5"], "1.5"), (["--date", "14/12"], "YYYY-MM-DD"),
-                     ([], "no score given")):
+    for bad, msg in (
+        (["--fma", "67"], "0 to 66"),
+        (["--tone", "5"], "1.5"),
+        (["--date", "14/12"], "YYYY-MM-DD"),
+        ([], "no score given"),
+    ):
         r = runner.invoke(app, ["patients", "score", "P001", *bad, "--profiles", str(prof)])
         assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output, r.output
     assert (prof / "P001.json").read_bytes() == before  # a refused score changes nothing
-    r = runner.invoke(app, ["report", "--patient", "P001", "--sessions", str(sessions), "--profiles", str(prof),
-                            "--out", str(tmp_path / "out")])
+    r = runner.invoke(
+        app,
+        [
+            "report",
+            "--patient",
+            "P001",
+            "--sessions",
+            str(sessions),
+            "--profiles",
+            str(prof),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "2026-12-20" in (tmp_path / "out" / "index.html").read_text()
-    r = runner.invoke(app, ["report", "--patient", "P404", "--sessions", str(sessions), "--profiles", str(prof)])
+    r = runner.invoke(
+        app, ["report", "--patient", "P404", "--sessions", str(sessions), "--profiles", str(prof)]
+    )
     assert r.exit_code == 2 and "no sessions and no profile" in r.output
 
 
@@ -301,7 +347,9 @@ def test_the_viewer_layout_shows_robot_joints_score_and_events(tmp_path: Path) -
     assert r.exit_code == 0 and "robot" in r.output and "joint 3" in r.output
 
 
-def test_passive_and_mirror_sessions_get_their_own_figures(patient: tuple[Path, Path], tmp_path: Path) -> None:
+def test_passive_and_mirror_sessions_get_their_own_figures(
+    patient: tuple[Path, Path], tmp_path: Path
+) -> None:
     sessions, _ = patient
     first = sorted(d for d in sessions.iterdir() if (d / "summary.json").exists())[0]
     rep = build_session_report(first, tmp_path / "passive")

@@ -24,7 +24,12 @@ def time_report(session: Path, out: Path | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         rep = build_session_report(session, out or Path(d) / "report")
         build_s = time.perf_counter() - t0
-    return {"build_s": build_s, "session_s": s.get("duration_s"), "ticks": s.get("ticks"), "figures": len(rep.figures)}
+    return {
+        "build_s": build_s,
+        "session_s": s.get("duration_s"),
+        "ticks": s.get("ticks"),
+        "figures": len(rep.figures),
+    }
 
 
 def main() -> None:  # pragma: no cover - a measurement, run by hand
@@ -38,7 +43,9 @@ def main() -> None:  # pragma: no cover - a measurement, run by hand
     with tempfile.TemporaryDirectory(prefix="exoapp-report-bench-") as d:
         t0 = time.perf_counter()
         session = run_session(
-            RunOptions(mode=args.mode, scenario=args.scenario, duration_s=args.duration, seed=0, sessions_dir=Path(d))  # type: ignore[arg-type]
+            RunOptions(
+                mode=args.mode, scenario=args.scenario, duration_s=args.duration, seed=0, sessions_dir=Path(d)
+            )
         )
         rec_s = time.perf_counter() - t0
         r = time_report(session)

@@ -62,10 +62,16 @@ class Page:
         c = f' class="{cls}"' if cls else ""
         self.parts.append(f"<p{c}>{esc(text)}</p>")
 
-    def table(self, header: Sequence[str], rows: Iterable[Sequence[Any]], table_id: str | None = None) -> None:
+    def table(
+        self, header: Sequence[str], rows: Iterable[Sequence[Any]], table_id: str | None = None
+    ) -> None:
         """Cells are escaped; a cell that is a number is right-aligned."""
         tid = f' id="{esc(table_id)}"' if table_id else ""
-        out = [f"<table{tid}><thead><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr></thead><tbody>"]
+        out = [
+            f"<table{tid}><thead><tr>"
+            + "".join(f"<th>{esc(h)}</th>" for h in header)
+            + "</tr></thead><tbody>"
+        ]
         for row in rows:
             cells = []
             for c in row:

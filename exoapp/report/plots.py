@@ -49,7 +49,7 @@ def spans(t: F64, on: NDArray[np.bool_]) -> list[tuple[float, float]]:
         return []
     d = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
-    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends)]
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=False)]
 
 
 def shade(ax: Any, intervals: list[tuple[float, float]], colour: str, label: str | None = None) -> None:
@@ -76,8 +76,12 @@ def figure(
     fig = Figure(figsize=(width, h), dpi=DPI)
     axes = fig.subplots(rows, cols, squeeze=False, **kw)
     fig.subplots_adjust(
-        left=left / width, right=1 - right / width, top=1 - top / h, bottom=bottom / h,
-        hspace=0.25 if kw.get("sharex") else 0.45, wspace=0.22,
+        left=left / width,
+        right=1 - right / width,
+        top=1 - top / h,
+        bottom=bottom / h,
+        hspace=0.25 if kw.get("sharex") else 0.45,
+        wspace=0.22,
     )
     return fig, axes
 

@@ -131,16 +131,38 @@ def _fig_rom(d: _Data, path: Path) -> Path:
     for j in range(N_JOINTS):
         y = N_JOINTS - 1 - j
         lo3, hi3 = TABLE3_Q_MIN_DEG[j], TABLE3_Q_MAX_DEG[j]
-        ax.barh(y, hi3 - lo3, left=lo3, height=0.8, color="#e8e8e8", edgecolor=plots.GREY,
-                label="Table 3 (robot)" if j == 0 else None)
+        ax.barh(
+            y,
+            hi3 - lo3,
+            left=lo3,
+            height=0.8,
+            color="#e8e8e8",
+            edgecolor=plots.GREY,
+            label="Table 3 (robot)" if j == 0 else None,
+        )
         lo_p, hi_p = (limits.get("min") or [None] * 5)[j], (limits.get("max") or [None] * 5)[j]
         if lo_p is not None and hi_p is not None:
-            ax.barh(y, hi_p - lo_p, left=lo_p, height=0.8, fill=False, edgecolor="black", lw=1.5,
-                    ls="--", label="prescribed (session)" if j == 0 else None)
+            ax.barh(
+                y,
+                hi_p - lo_p,
+                left=lo_p,
+                height=0.8,
+                fill=False,
+                edgecolor="black",
+                lw=1.5,
+                ls="--",
+                label="prescribed (session)" if j == 0 else None,
+            )
         lo_r, hi_r = (reached.get("min") or [None] * 5)[j], (reached.get("max") or [None] * 5)[j]
         if lo_r is not None and hi_r is not None:
-            ax.barh(y, max(hi_r - lo_r, 0.3), left=lo_r, height=0.4, color=plots.MEASURED,
-                    label="reached" if j == 0 else None)
+            ax.barh(
+                y,
+                max(hi_r - lo_r, 0.3),
+                left=lo_r,
+                height=0.4,
+                color=plots.MEASURED,
+                label="reached" if j == 0 else None,
+            )
             ax.text(hi_r + 2, y, f"{round(lo_r)}° to {round(hi_r)}°", va="center", fontsize=8)
     ax.set_yticks(range(N_JOINTS), [f"joint {N_JOINTS - i}" for i in range(N_JOINTS)])
     ax.set_xlabel("joint angle (deg)")
@@ -235,8 +257,12 @@ def _fig_mirror(d: _Data, path: Path) -> Path:
     fig, axes = plots.figure(N_JOINTS, 1, height=1.6, sharex=True)
     for j in range(N_JOINTS):
         ax = axes[j, 0]
-        ax.plot(*plots.envelope(d.t, _deg(intent[:, j])), color=plots.HEALTHY, lw=0.9,
-                label="healthy side, mirrored (intention)")
+        ax.plot(
+            *plots.envelope(d.t, _deg(intent[:, j])),
+            color=plots.HEALTHY,
+            lw=0.9,
+            label="healthy side, mirrored (intention)",
+        )
         ax.plot(*plots.envelope(d.t, _deg(d.q[:, j])), color=plots.MEASURED, lw=0.9, label="affected side q")
         _shade_common(ax, d, False)
         ax.set_ylabel(f"joint {j + 1} (deg)")
@@ -247,7 +273,9 @@ def _fig_mirror(d: _Data, path: Path) -> Path:
     return plots.save(fig, path)
 
 
-def _passive_lifts(d: _Data, ps: dict[str, Any]) -> tuple[list[dict[str, Any]], np.ndarray, list[np.ndarray], list[int]]:
+def _passive_lifts(
+    d: _Data, ps: dict[str, Any]
+) -> tuple[list[dict[str, Any]], np.ndarray, list[np.ndarray], list[int]]:
     """Per costed repetition, its row and its lift's q_d on the task joints (from the signals)."""
     pc = d.config.get("passive") or {}
     joints = [int(j) - 1 for j in pc.get("joints", (1, 2, 4))]
@@ -284,8 +312,14 @@ def _fig_passive(d: _Data, ps: dict[str, Any], dist_path: Path, cost_path: Path)
             ax.fill_between(tl, mu - 2 * sd, mu + 2 * sd, color="#d62728", alpha=0.15, lw=0)
             ax.plot(tl, mu, color="#d62728", lw=2.0, label="mean ± 2σ, " + ("final" if finals else "last 10"))
         if best >= 0 and len(lifts[best]):
-            ax.plot(tl[: len(lifts[best])], lifts[best][:, c], color="black", ls="--", lw=1.4,
-                    label="lowest-cost repetition")
+            ax.plot(
+                tl[: len(lifts[best])],
+                lifts[best][:, c],
+                color="black",
+                ls="--",
+                lw=1.4,
+                label="lowest-cost repetition",
+            )
         ax.set_title(f"joint {j + 1}")
         ax.set_xlabel("time in the lift (s)")
         ax.grid(alpha=0.3)
@@ -299,7 +333,7 @@ def _fig_passive(d: _Data, ps: dict[str, Any], dist_path: Path, cost_path: Path)
     fig, axes = plots.figure(2, 1, height=2.0, sharex=True)
     a, b = axes[0, 0], axes[1, 0]
     kinds = sorted({str(r.get("kind")) for r in rows})
-    for kind, marker in zip(kinds, "osD^v*"):
+    for kind, marker in zip(kinds, "osD^v*", strict=False):
         idx = [i for i, r in enumerate(rows) if str(r.get("kind")) == kind]
         a.plot(idx, [rows[i]["cost"] for i in idx], marker, ms=4, label=kind)
         b.plot(idx, [rows[i].get("rmse_deg", math.nan) for i in idx], marker, ms=4, label=kind)
@@ -319,19 +353,49 @@ def _fig_passive(d: _Data, ps: dict[str, Any], dist_path: Path, cost_path: Path)
 
 # The figures every session gets, in page order: file, drawing, heading, anchor, caption, alt text.
 SECTIONS: tuple[tuple[str, Callable[[_Data, Path], Path], str, str, str, str], ...] = (
-    ("rom.png", _fig_rom, "Range of motion", "rom",
-     "Grey: the robot's range (Table 3). Dashed: the range prescribed for this session. "
-     "Blue: what the patient reached while the robot was in control.", "range of motion per joint"),
-    ("joints.png", _fig_joints, "Joint angles", "joints",
-     "Measured q against the desired q_d (after refinement) and the mode's reference q_r. "
-     "Red shading: the safety layer stopped the motion and held the arm.", "joint angles"),
-    ("torque.png", _fig_torque, "Interaction torque", "torque",
-     "The torque between the patient's arm and the robot; orange: scenario events.", "interaction torque"),
-    ("anomaly.png", _fig_anomaly, "Anomaly score and w(s)", "anomaly",
-     "Top: the anomaly score s. Bottom: the impedance weighting w(s) it sets (lower: more compliant). "
-     "Orange: scenario events; blue: the detector stepped in (w below λ₂).", "anomaly score and w"),
-    ("safety.png", _fig_safety, "Safety events", "safety",
-     "The safety layer's state over the session, each safety event a red line.", "safety state"),
+    (
+        "rom.png",
+        _fig_rom,
+        "Range of motion",
+        "rom",
+        "Grey: the robot's range (Table 3). Dashed: the range prescribed for this session. "
+        "Blue: what the patient reached while the robot was in control.",
+        "range of motion per joint",
+    ),
+    (
+        "joints.png",
+        _fig_joints,
+        "Joint angles",
+        "joints",
+        "Measured q against the desired q_d (after refinement) and the mode's reference q_r. "
+        "Red shading: the safety layer stopped the motion and held the arm.",
+        "joint angles",
+    ),
+    (
+        "torque.png",
+        _fig_torque,
+        "Interaction torque",
+        "torque",
+        "The torque between the patient's arm and the robot; orange: scenario events.",
+        "interaction torque",
+    ),
+    (
+        "anomaly.png",
+        _fig_anomaly,
+        "Anomaly score and w(s)",
+        "anomaly",
+        "Top: the anomaly score s. Bottom: the impedance weighting w(s) it sets (lower: more compliant). "
+        "Orange: scenario events; blue: the detector stepped in (w below λ₂).",
+        "anomaly score and w",
+    ),
+    (
+        "safety.png",
+        _fig_safety,
+        "Safety events",
+        "safety",
+        "The safety layer's state over the session, each safety event a red line.",
+        "safety state",
+    ),
 )
 
 
@@ -380,9 +444,14 @@ def key_figures(d: _Data) -> dict[str, Any]:
 def _key_table(page: Page, key: dict[str, Any]) -> None:
     rom = key.get("rom_reached_deg") or {}
     lo, hi = rom.get("min") or [], rom.get("max") or []
-    rom_txt = ", ".join(
-        f"{fmt(a if a is None else round(a), 'd')} to {fmt(b if b is None else round(b), 'd')}" for a, b in zip(lo, hi)
-    ) if lo and hi else "–"
+    rom_txt = (
+        ", ".join(
+            f"{fmt(a if a is None else round(a), 'd')} to {fmt(b if b is None else round(b), 'd')}"
+            for a, b in zip(lo, hi, strict=False)
+        )
+        if lo and hi
+        else "–"
+    )
     status = str(key.get("status"))
     if key.get("stopped_by"):
         status += f", ended by: {key['stopped_by']}"
@@ -393,13 +462,19 @@ def _key_table(page: Page, key: dict[str, Any]) -> None:
         ("status", status),
         ("started", str(key.get("started") or "–")),
         ("duration", fmt(key.get("duration_s"), ".1f", "s")),
-        ("backend / clock / scenario", f"{key.get('backend') or '–'} / {key.get('clock') or '–'} / {key.get('scenario') or '–'}"),
+        (
+            "backend / clock / scenario",
+            f"{key.get('backend') or '–'} / {key.get('clock') or '–'} / {key.get('scenario') or '–'}",
+        ),
         ("patient", str(key.get("patient") or "–")),
         ("tracking RMSE, joints 1-5 (deg)", fmt_joints(key.get("tracking_rmse_deg"))),
         ("range of motion reached, joints 1-5 (deg)", rom_txt),
         ("worst excursion past the range, joints 1-5 (deg)", fmt_joints(key.get("rom_violation_max_deg"))),
         ("interaction torque RMS, joints 1-5 (N·m)", fmt_joints(key.get("tau_e_rms_Nm"))),
-        ("mean anomaly score / mean w(s)", f"{fmt(key.get('anomaly_score_mean'), '.3f')} / {fmt(key.get('w_mean'), '.2f')}"),
+        (
+            "mean anomaly score / mean w(s)",
+            f"{fmt(key.get('anomaly_score_mean'), '.3f')} / {fmt(key.get('w_mean'), '.2f')}",
+        ),
         ("safety events", str(key.get("safety_events"))),
         ("missed 1 kHz deadlines", str(key.get("missed_deadlines"))),
     ]
@@ -409,11 +484,18 @@ def _key_table(page: Page, key: dict[str, Any]) -> None:
         rows.append(
             (
                 "individualized / original assistance: RMSE, score, cost",
-                ", ".join(fmt(norm.get(k), ".3f") for k in ("rmse_deg", "score", "cost")) if norm else "not measured yet",
+                ", ".join(fmt(norm.get(k), ".3f") for k in ("rmse_deg", "score", "cost"))
+                if norm
+                else "not measured yet",
             )
         )
     if "mirror_tracking_rmse_deg" in key:
-        rows.append(("RMSE against the mirrored intention, joints 1-5 (deg)", fmt_joints(key["mirror_tracking_rmse_deg"])))
+        rows.append(
+            (
+                "RMSE against the mirrored intention, joints 1-5 (deg)",
+                fmt_joints(key["mirror_tracking_rmse_deg"]),
+            )
+        )
     page.heading("Key figures", "key")
     page.table(["figure", "value"], rows, table_id="key-figures")
 
@@ -423,7 +505,10 @@ def _events_table(page: Page, d: _Data) -> None:
     if not ev:
         page.para("No safety event: the robot never had to step in.", cls="ok")
         return
-    rows = [(fmt(d.rel(e.get("t", 0.0)), ".3f"), str(e.get("kind")), str(e.get("message", ""))) for e in ev[:MAX_EVENT_ROWS]]
+    rows = [
+        (fmt(d.rel(e.get("t", 0.0)), ".3f"), str(e.get("kind")), str(e.get("message", "")))
+        for e in ev[:MAX_EVENT_ROWS]
+    ]
     page.table(["t (s)", "event", "message"], rows, table_id="safety-events")
     if len(ev) > MAX_EVENT_ROWS:
         page.para(f"… and {len(ev) - MAX_EVENT_ROWS} more in events.jsonl.", cls="note")
@@ -455,17 +540,28 @@ def _write(d: _Data, out: Path, progress: Callable[[str], None] | None) -> tuple
         say("passive following")
         _fig_passive(d, ps, out / "passive_assistance.png", out / "passive_cost.png")
         page.heading("Passive following: the assistance per repetition", "passive")
-        add("passive_assistance.png", "Every costed repetition's assistance trajectory q_d over the lift. Red: mean "
-            "± 2σ of the final repetitions (or the last 10); black dashed: the repetition with the lowest cost.",
-            "assistance per repetition")
-        add("passive_cost.png", "The cost of eq. (33) and the tracking RMSE of each repetition, by phase.",
-            "cost per repetition")
+        add(
+            "passive_assistance.png",
+            "Every costed repetition's assistance trajectory q_d over the lift. Red: mean "
+            "± 2σ of the final repetitions (or the last 10); black dashed: the repetition with the lowest "
+            "cost.",
+            "assistance per repetition",
+        )
+        add(
+            "passive_cost.png",
+            "The cost of eq. (33) and the tracking RMSE of each repetition, by phase.",
+            "cost per repetition",
+        )
     if d.mode == "mirror" or isinstance(d.mode_summary.get("mirror"), dict):
         say("mirroring")
         _fig_mirror(d, out / "mirror.png")
         page.heading("Mirroring", "mirror")
-        add("mirror.png", "The healthy side's motion, mirrored into the affected arm's convention, against the "
-            "affected side.", "healthy-side intention against the affected side")
+        add(
+            "mirror.png",
+            "The healthy side's motion, mirrored into the affected arm's convention, against the "
+            "affected side.",
+            "healthy-side intention against the affected side",
+        )
     page.para(
         f"Made by exoapp report from {d.session.name} (summary.json, signals.parquet, events.jsonl). "
         "For every signal in 3D, open the recording: exoapp view " + d.session.name,
