@@ -30,6 +30,7 @@ from exoapp.detect.evaluate import roc_auc
 from exoapp.detect.live import DetectorError, LiveDetector
 from exoapp.detect.vae import VaeDetector, VAEModel
 from exoapp.detect.windows import L_S, N_C, TAU_E, block_means, sliding
+from exoapp.errors import ExoappError
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "weights" / "detector.safetensors"
@@ -358,14 +359,22 @@ def test_shipped_deviation_auc(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="excessive movement: AUC 0.872 measured (target 0.95); the score rises only once the pull "
-    "has grown, late in the 2.5 s ramp the label counts from its start (docs/detector.md)",
-    strict=False,
-)
 def test_shipped_excessive_auc(tmp_path: Path) -> None:
+    """As in the paper's experiment, the person lowers the arm past the normal range while the robot
+    yields (transparent mode: evaluate's default protocol, PAPER_MODES)."""
     _shipped()
     from exoapp.detect.evaluate import evaluate
 
     r = evaluate([SCENARIOS / "excessive.toml"], sessions_dir=tmp_path, impedance=None, models=("diffusion",))
+    assert r["scenarios"]["excessive"]["mode"] == "transparent"
     assert r["scenarios"]["excessive"]["diffusion"]["auc"] >= 0.95
+
+
+def test_the_paper_protocol_runs_each_scenario_in_its_experiment_mode() -> None:
+    from exoapp.detect.evaluate import paper_mode
+
+    assert paper_mode([{"kind": "excessive"}]) == "transparent"
+    assert paper_mode([{"kind": "tremor"}]) == "track"
+    assert paper_mode([{"kind": "deviation"}, {"kind": "deviation"}]) == "track"
+    with pytest.raises(ExoappError, match="need different modes"):
+        paper_mode([{"kind": "tremor"}, {"kind": "excessive"}])

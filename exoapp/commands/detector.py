@@ -187,7 +187,13 @@ def eval_detector(
     ] = None,
     seed: Annotated[int, typer.Option(help="random seed, same for every run")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
-    mode: Annotated[str, typer.Option(help="track (the robot guides) or transparent")] = "track",
+    mode: Annotated[
+        str,
+        typer.Option(
+            help="paper (each scenario as in the paper's experiment: excessive movement transparent, "
+            "the others track), track (the robot guides) or transparent"
+        ),
+    ] = "paper",
     models: Annotated[str, typer.Option(help="comma-separated: diffusion,vae")] = "diffusion,vae",
     detector_weights: Annotated[Path | None, typer.Option(help="diffusion weights")] = None,
     vae_weights: Annotated[Path | None, typer.Option(help="VAE weights")] = None,
@@ -205,6 +211,8 @@ def eval_detector(
     from exoapp.detect.evaluate import CONFLICT_SCENARIO, evaluate
 
     try:
+        if mode not in ("paper", "track", "transparent"):
+            raise ExoappError(f"--mode {mode!r}: expected paper, track or transparent")
         names = tuple(m.strip() for m in models.split(",") if m.strip())
         for m in names:
             if m not in ("diffusion", "vae"):
@@ -229,12 +237,12 @@ def eval_detector(
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
-    typer.echo("scenario      model       AUC    recovery (s)   normal level   stopped by")
+    typer.echo("scenario      mode         model       AUC    recovery (s)   normal level   stopped by")
     for name, sc in result["scenarios"].items():
         for m in names:
             r = sc[m]
             typer.echo(
-                f"{name:<13} {m:<10} {r['auc']:6.3f}   {r['recovery_max_s']:8.2f}      "
+                f"{name:<13} {sc['mode']:<12} {m:<10} {r['auc']:6.3f}   {r['recovery_max_s']:8.2f}      "
                 f"{r['normal_level']:8.3f}      {r['stopped_by']}"
             )
     if "impedance" in result:

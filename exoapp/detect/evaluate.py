@@ -1,12 +1,13 @@
 """``exoapp eval detector``: the detectors live in simulated anomalies; ROC AUC, recovery, Figure 15.
 
 For each scenario and each model (``diffusion``, ``vae``) one session runs with that detector live
-(``detector.enabled``), in ``track`` mode by default: the robot guides the person along the
-scenario's own sinusoid (:func:`track_options`), as in the paper's anomaly experiments, where the
-robot assists and the person trembles, overreaches or deviates. (In ``transparent`` mode, the other
-choice, the robot yields to every movement, so a deviation is observable only at its onset and
-release: docs/detector.md.) In track mode w(s) acts, so each model's session is its own closed
-loop. From the session's own ``signals.parquet``:
+(``detector.enabled``). By default (``mode="paper"``) each scenario runs in the condition of the
+paper's own experiment (:data:`PAPER_MODES`): in ``track`` mode, where the robot guides the person
+along the scenario's own sinusoid (:func:`track_options`) and the person trembles or deviates from
+it, and, for the excessive movement, in ``transparent`` mode, where the person lowers the arm past
+the normal range and the robot yields. ``mode="track"`` or ``"transparent"`` runs every scenario in
+that one mode (docs/detector.md has both tables). In track mode w(s) acts, so each model's session
+is its own closed loop. From the session's own ``signals.parquet``:
 
 * **ROC AUC** of the per-tick ``anomaly_score`` against ``label_anomaly`` (rank-based, ties averaged:
   ``scipy.stats.rankdata``), over the *evaluated ticks*: from the first score (the window is full,
@@ -32,6 +33,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+# ``mode="paper"``: each scenario in the condition of the paper's own experiment ("Anomaly
+# Detection"): the tremor with the robot held at rest, the balance deviation with the robot holding
+# "a static equilibrium position ... in which the robot offered assistance" (the robot guides:
+# track), and the excessive movement with the participant lowering the arm "progressively across
+# the motion boundary" while wearing the robot, which therefore yields (transparent).
+PAPER_MODES = {"tremor": "track", "deviation": "track", "excessive": "transparent"}
 FAR_S = 2.0
 HORIZON_S = 3.0
 MODELS = ("diffusion", "vae")
@@ -124,6 +131,17 @@ def _events(scenario: Any) -> list[dict[str, Any]]:
     return [{"kind": e.KIND, "start_s": e.start_s, "end_s": e.end_s} for e in scenario.events]
 
 
+def paper_mode(events: list[dict[str, Any]]) -> str:
+    """The mode of the paper's experiment for a scenario's events (:data:`PAPER_MODES`)."""
+    modes = {PAPER_MODES.get(str(e["kind"]), "track") for e in events} or {"track"}
+    if len(modes) > 1:
+        from exoapp.errors import ConfigError
+
+        kinds = sorted(str(e["kind"]) for e in events)
+        raise ConfigError("events", f"mode paper: the events {kinds} need different modes")
+    return modes.pop()
+
+
 def track_options(scenario: Any) -> dict[str, Any]:
     """``track`` options that make the robot's reference the scenario's own sinusoid."""
     mo = scenario.motion
@@ -201,7 +219,7 @@ def evaluate(
     seed: int = 0,
     models: tuple[str, ...] = MODELS,
     weights: dict[str, Path | None] | None = None,
-    mode: str = "track",
+    mode: str = "paper",
     ddim_steps: int = 0,
     sessions_dir: Path = Path("sessions/eval-detector"),
     impedance: Path | None = CONFLICT_SCENARIO,
@@ -216,18 +234,19 @@ def evaluate(
     for sp in scenarios:
         sc = load_scenario(sp)
         events = _events(sc)
-        entry: dict[str, Any] = {"file": str(sp), "events": events}
+        run_mode = paper_mode(events) if mode == "paper" else mode
+        entry: dict[str, Any] = {"file": str(sp), "events": events, "mode": run_mode}
         for model in models:
             if progress is not None:
                 progress(f"{sc.name}: {model}")
             session = run_session(
                 RunOptions(
-                    mode=mode,
+                    mode=run_mode,
                     scenario=Path(sp),
                     seed=seed,
                     realtime=False,
                     sessions_dir=sessions_dir,
-                    mode_options=track_options(sc) if mode == "track" else {},
+                    mode_options=track_options(sc) if run_mode == "track" else {},
                     overrides=_detector_overrides(model, weights.get(model), ddim_steps),
                 )
             )
