@@ -10,6 +10,13 @@ Protocol: the control thread pushes tick rows into :class:`SharedRing` (a numpy 
 forwards events and the final ``close`` over a pipe. The child drains the ring every flush period.
 If the parent dies (SIGKILL), the child notices its parent is gone, writes what the ring still holds
 and leaves the session marked incomplete.
+
+A dead parent shows up first as the end of the pipe (the kernel closes the parent's end), not as a
+new parent id: ``poll`` then says there is something to read and ``recv`` raises ``EOFError``. That
+end of the pipe is the orphan signal, handled like the parent id changing. A watchdog thread ends
+the process (``os._exit``) :data:`ORPHAN_GRACE_S` after the parent is gone, whatever the main thread
+is blocked in (a write, the Rerun stream's flush at interpreter exit), so that an orphaned recorder
+never outlives its session by more than a few seconds.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -33,6 +41,12 @@ from numpy.typing import NDArray
 from exoapp.errors import SessionError
 
 _HEADER = 2  # int64 slots before the rows: head (rows pushed), tail (rows drained)
+# Seconds an orphaned recorder has to write what the ring holds and close the files before the
+# watchdog ends it; the SIGKILL rows of docs/faults.md (`exoapp faults`) show how long it takes.
+ORPHAN_GRACE_S = 5.0
+# A full ring that the recorder has not drained for this long means it is stuck (it drains every
+# flush period, 0.5 s by default): the session stops safely instead of waiting on it.
+STALL_S = 15.0
 
 
 class SharedRing:
@@ -120,7 +134,11 @@ def _child(
         except Exception as e:  # reported to the parent, which raises it as a SessionError
             conn.send(("error", f"{type(e).__name__}: {e}"))
             return
-        conn.send(("path", str(writer.path)))
+        try:
+            conn.send(("path", str(writer.path)))
+        except OSError:  # the parent died while the folder was made: keep it, marked incomplete
+            _close_orphaned(writer, ring)
+            return
         try:
             _serve(writer, ring, conn, parent_pid, flush_s)
         except (OSError, SessionError) as e:  # a full disk, a vanished folder: the parent stops safely
@@ -136,16 +154,55 @@ def _child(
                         "the files written so far are kept",
                     )
                 )
+            # Leave at once: the writer is half open and the interpreter's exit would flush the
+            # Rerun stream onto the same full disk, where it can block; a recorder that hangs
+            # there looks alive to the parent. What reached the disk is kept either way.
+            os._exit(4)
     finally:
         ring.close()
 
 
+def _parent_gone(parent_pid: int) -> bool:
+    """Whether the control process died: its child is re-parented (to init or a subreaper)."""
+    return os.getppid() != parent_pid
+
+
+def _watch_parent(parent_pid: int, grace_s: float, poll_s: float = 0.2) -> threading.Thread:
+    """Start a daemon thread that ends this process ``grace_s`` after the parent is gone.
+
+    Why a thread and ``os._exit``: the main thread may be blocked where no check runs (a write to
+    a slow disk, a flush inside the Rerun SDK during interpreter shutdown); an earlier session found
+    recorders re-parented to init still alive 20 minutes after their parent was SIGKILLed.
+    """
+
+    def run() -> None:
+        while not _parent_gone(parent_pid):
+            time.sleep(poll_s)
+        time.sleep(grace_s)  # the main thread's own orphan path closes the files meanwhile
+        os._exit(3)
+
+    th = threading.Thread(target=run, name="exoapp-recorder-orphan-watch", daemon=True)
+    th.start()
+    return th
+
+
+def _close_orphaned(writer: Any, ring: SharedRing) -> None:
+    """The parent is gone: write what the ring still holds and mark the session incomplete."""
+    rows = ring.drain()
+    if len(rows):
+        writer.write_batch(rows)
+    writer.close({"stopped_by": "control process died"}, status="incomplete")
+
+
 def _serve(writer: Any, ring: SharedRing, conn: Connection, parent_pid: int, flush_s: float) -> None:
     """Drain the ring into the writer until the parent says close (or is gone)."""
-    summary: dict[str, Any] | None = None
-    while summary is None:
-        if conn.poll(flush_s):
-            msg = conn.recv()
+    while True:
+        try:
+            msg = conn.recv() if conn.poll(flush_s) else None
+        except (EOFError, ConnectionError):  # the parent's end closed: it died (SIGKILL)
+            _close_orphaned(writer, ring)
+            return
+        if msg is not None:
             kind = msg[0]
             if kind == "events":
                 for t, tick, ek, message, extra in msg[1]:
@@ -156,15 +213,12 @@ def _serve(writer: Any, ring: SharedRing, conn: Connection, parent_pid: int, flu
                     writer.write_batch(rows)
                 summary = writer.close(msg[1], status=msg[2])
                 conn.send(("summary", summary))
-                break
+                return
         rows = ring.drain()
         if len(rows):
             writer.write_batch(rows)
-        if os.getppid() != parent_pid:  # the parent was killed: keep what we have
-            rows = ring.drain()
-            if len(rows):
-                writer.write_batch(rows)
-            writer.close({"stopped_by": "control process died"}, status="incomplete")
+        if _parent_gone(parent_pid):  # the parent was killed but its end is still open somewhere
+            _close_orphaned(writer, ring)
             return
 
 
@@ -193,6 +247,7 @@ class RecorderProcess:
         self._conn.send(("start", args))
         self.path = Path(self._expect("path", timeout=60.0))
         self._closed = False
+        self._tail_seen = (0, time.monotonic())  # (ring tail, when it last moved or had room)
 
     def _expect(self, kind: str, timeout: float) -> Any:
         t0 = time.monotonic()
@@ -219,8 +274,25 @@ class RecorderProcess:
         )
 
     def alive(self) -> bool:
-        """Whether the recorder process still runs (it exits on a write failure such as a full disk)."""
-        return self.proc.poll() is None
+        """Whether the recorder still records: its process runs, it has not reported a write
+        failure (a full disk), and it has not left a full ring undrained for :data:`STALL_S`.
+
+        Why more than the process: a recorder blocked in a write (or on its way out after a
+        failure) is a running process that records nothing. The control loop in ``--fast`` waits
+        for ring space, so without this the whole session would wait on it for good.
+        """
+        if self.proc.poll() is not None or self.failure():
+            return False
+        tail, now = int(self.ring.ctr[1]), time.monotonic()
+        if self.ring.free() > 0 or tail != self._tail_seen[0]:
+            self._tail_seen = (tail, now)
+        elif now - self._tail_seen[1] > STALL_S:
+            self._failure = (
+                f"the recorder drained nothing for {STALL_S:.0f} s with its ring full "
+                "(a blocked write: check the disk and the sessions folder); the files written so far are kept"
+            )
+            return False
+        return True
 
     def failure(self) -> str:
         """Why the recorder stopped, if it said (its last message), else an empty string."""
@@ -267,10 +339,14 @@ class RecorderProcess:
 def main(fd: int) -> None:
     """Entry point of the recorder process (``python -m exoapp.runtime.recorder_proc FD``)."""
     conn = Connection(fd)
-    kind, args = conn.recv()
+    try:
+        kind, args = conn.recv()
+    except EOFError:  # the parent died before it could say what to record: nothing to keep
+        return
     if kind != "start":  # pragma: no cover
         raise SystemExit(f"recorder: unexpected first message {kind!r}")
     ring_name, capacity, width, parent_pid, flush_s, create_kwargs = args
+    _watch_parent(parent_pid, ORPHAN_GRACE_S)
     _child(ring_name, capacity, width, conn, parent_pid, flush_s, create_kwargs)
 
 
