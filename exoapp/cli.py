@@ -218,17 +218,29 @@ def doctor(
 @app.command()
 def faults(
     as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False,
-    write: Annotated[
-        Path | None, typer.Option(help="write the Markdown table here (docs/faults.md)")
-    ] = None,
+    write: Annotated[Path | None, typer.Option(help="write the Markdown table here (docs/faults.md)")] = None,
     only: Annotated[list[str] | None, typer.Option(help="run only this case (repeatable)")] = None,
+    backend: Annotated[
+        str, typer.Option(help="sim, can (emulated, docs/can.md) or all: each case where it makes sense")
+    ] = "all",
 ) -> None:
-    """Run the fault-injection suite: every fault on a real session; time to a safe state, worst
-    range excursion, files complete (exoapp/reliability.py)."""
-    from exoapp.reliability import markdown, run_all
+    """Run the fault-injection suite: every fault on a real session, in simulation and over emulated
+    CAN; time to a safe state, worst range excursion, files complete (exoapp/reliability.py)."""
+    from exoapp.reliability import CASES, markdown, run_all, runs
 
-    results = run_all(only=only, progress=lambda m: typer.echo(f"faults: {m}", err=True))
-    cmd = "exoapp faults --write docs/faults.md"
+    try:
+        runs(backend)
+        unknown = sorted(set(only or []) - {c.name for c in CASES})
+        if unknown:
+            raise ExoappError(
+                f"--only {unknown[0]!r}: no such fault case",
+                hint="the cases are the rows of docs/faults.md, e.g. --only 'sensor NaN'",
+            )
+    except ExoappError as e:
+        _fail(e)
+        return
+    results = run_all(only=only, backend=backend, progress=lambda m: typer.echo(f"faults: {m}", err=True))
+    cmd = "exoapp faults --write docs/faults.md" + ("" if backend == "all" else f" --backend {backend}")
     if write is not None:
         from exoapp.sessions.atomic import atomic_write_bytes
 
