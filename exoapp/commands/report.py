@@ -3,8 +3,8 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from datetime import date as _date
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Annotated
 
@@ -99,7 +99,9 @@ def score_cmd(
     patient_id: Annotated[str, typer.Argument(help="patient ID (e.g. P007)")],
     fma: Annotated[float | None, typer.Option(help="Fugl-Meyer upper-limb score, 0-66")] = None,
     tone: Annotated[str | None, typer.Option(help="muscle-tone grade 0, 1, 1+ (=1.5), 2, 3 or 4")] = None,
-    on: Annotated[str | None, typer.Option("--date", help="date of the assessment, YYYY-MM-DD (default today)")] = None,
+    on: Annotated[
+        str | None, typer.Option("--date", help="date of the assessment, YYYY-MM-DD (default today)")
+    ] = None,
     note: Annotated[str, typer.Option(help="free text kept with the score")] = "",
     profiles: ProfilesOpt = None,
     sessions: SessionsOpt = Path("sessions"),
@@ -109,7 +111,7 @@ def score_cmd(
 
     g = _tone(tone)
     if on is None:
-        day = datetime.now(timezone.utc).date().isoformat()
+        day = datetime.now(UTC).date().isoformat()
     else:
         try:
             day = _date.fromisoformat(on).isoformat()
@@ -122,5 +124,7 @@ def score_cmd(
     except ExoappError as e:
         fail(e)
         return
-    typer.echo(f"{patient_id}: {day} recorded (FMA {format(fma, 'g') if fma is not None else '-'}, tone "
-               f"{g if g is not None else '-'}); {len(prof.clinical)} assessments in {root}")
+    typer.echo(
+        f"{patient_id}: {day} recorded (FMA {format(fma, 'g') if fma is not None else '-'}, tone "
+        f"{g if g is not None else '-'}); {len(prof.clinical)} assessments in {root}"
+    )

@@ -16,9 +16,11 @@ to do.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -158,6 +160,33 @@ def load_weights(path: Path | str, *, kind: str) -> tuple[dict[str, torch.Tensor
             f"{path}: holds a {got!r} model, expected {kind!r}", hint=f"pass the {kind} weights file instead"
         )
     return tensors, arch
+
+
+# What a model's constructor raises for an architecture field of the wrong type or value (a string
+# where a width goes, a width of -1, NaN steps): torch and int() say it without naming the file.
+ARCH_BUILD_ERRORS = (KeyError, TypeError, ValueError, RuntimeError, IndexError, AssertionError,
+                     AttributeError, OverflowError, ZeroDivisionError)  # fmt: skip
+
+
+@contextlib.contextmanager
+def arch_errors(path: Path | str) -> Iterator[None]:
+    """Around building a model from a file's architecture metadata: a failure is a WeightsError.
+
+    Why: the metadata comes from a file the user passed (``--weights``, ``predictor=PATH``,
+    ``[detector] weights``); a field edited or damaged by hand otherwise fails deep inside a
+    constructor (tests/test_fuzz_loaders.py finds dozens of such places). Use as
+    ``with arch_errors(path): net = Net(Arch.from_dict(arch))`` before :func:`check_state`.
+    """
+    try:
+        yield
+    except WeightsError:
+        raise
+    except ARCH_BUILD_ERRORS as e:
+        raise WeightsError(
+            f"{path}: the architecture in its metadata does not build a model ({type(e).__name__}: "
+            f"{_first_line(e)})",
+            hint="the file was edited or written by another version; retrain or restore it",
+        ) from None
 
 
 def check_state(model: nn.Module, tensors: dict[str, torch.Tensor], path: Path | str) -> None:

@@ -19,6 +19,7 @@ folder, fsync, rename), so a crash or SIGKILL during a save leaves the previous 
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,6 +132,7 @@ class PatientProfile:
                 f"the profile {path} is not a version-{VERSION} profile of {patient_id}",
                 hint="move it away to start this patient afresh",
             )
+        _check_fields(d, path)
         return cls(
             patient_id=patient_id,
             state=d.get("state"),
@@ -141,6 +143,37 @@ class PatientProfile:
             updated=str(d.get("updated", "")),
             clinical=_clinical(d.get("clinical"), path),
         )
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+# What each top-level field must be, checked at load: a profile edited by hand or damaged on disk
+# is refused with its field named, rather than failing later in a listing or mid-session.
+_FIELDS: dict[str, tuple[str, Any]] = {
+    "state": ("an object or null", lambda v: v is None or isinstance(v, dict)),
+    "score_scale": ("a finite number or null", lambda v: v is None or _is_num(v)),
+    "segments_m": (
+        "an object of lengths in metres",
+        lambda v: v is None or (isinstance(v, dict) and all(_is_num(x) and x > 0 for x in v.values())),
+    ),
+    "sessions": (
+        "a list of objects",
+        lambda v: v is None or (isinstance(v, list) and all(isinstance(r, dict) for r in v)),
+    ),
+    "created": ("a date string", lambda v: v is None or isinstance(v, str)),
+    "updated": ("a date string", lambda v: v is None or isinstance(v, str)),
+}
+
+
+def _check_fields(d: dict[str, Any], path: Path) -> None:
+    for key, (want, ok) in _FIELDS.items():
+        if not ok(d.get(key)):
+            raise ProfileError(
+                f"the profile {path} is damaged: {key} is {json.dumps(d.get(key))[:40]}, expected {want}",
+                hint="restore it from a backup, or move it away to start this patient afresh",
+            )
 
 
 FMA_MAX = 66  # the upper-limb part of the Fugl-Meyer assessment
@@ -210,18 +243,25 @@ def list_profiles(root: Path | str) -> list[dict[str, Any]]:
             rows.append({"patient": pid, "error": str(e)})
             continue
         st = prof.state or {}
-        res = st.get("results") or []
-        best = st.get("best")
-        rows.append(
-            {
+        try:  # the state's inside is the individualization's (checked when a session resumes it)
+            res = st.get("results") or []
+            best = st.get("best")
+            row = {
                 "patient": pid,
                 "sessions": len(prof.sessions),
                 "repetitions": sum(int(s.get("repetitions", 0)) for s in prof.sessions),
-                "phase": st.get("phase", "new"),
-                "restart": st.get("restart", 0),
-                "iterations": res[best]["iterations"] if best is not None and res else None,
+                "phase": str(st.get("phase", "new")),
+                "restart": int(st.get("restart", 0)),
+                "iterations": int(res[best]["iterations"]) if best is not None and res else None,
                 "updated": prof.updated,
                 "path": str(p),
             }
-        )
+        except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
+            err = ProfileError(
+                f"the profile {p} is damaged: its state does not read ({type(e).__name__}: {e})",
+                hint="restore it from a backup, or move it away to start this patient afresh",
+            )
+            rows.append({"patient": pid, "error": str(err)})
+            continue
+        rows.append(row)
     return rows

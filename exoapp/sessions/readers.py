@@ -317,8 +317,10 @@ def rrd_scalars(path: Path, entity: str) -> NDArray[np.float64]:
 class SessionInfo:
     """Key figures of one session folder, for ``exoapp sessions``.
 
-    ``status`` is the summary's (``complete``, ``aborted``) or ``incomplete`` when there is no
-    readable summary; then the figures are what could be found (``problem`` says what is wrong).
+    ``status`` is the summary's (``complete``, ``aborted``, or ``incomplete`` when the recorder
+    closed the session after its control process died), ``incomplete`` when there is no readable
+    summary (then the figures are what could be found), or ``damaged`` when a part file was torn or
+    removed after the session closed. ``problem`` says what is wrong.
     """
 
     name: str
@@ -349,7 +351,7 @@ class SessionInfo:
         dur = fmt(self.duration_s, ".1f")
         ticks = "?" if self.ticks is None else str(self.ticks)
         text = f"{self.name:<40} {self.status:<10} {self.mode:<14} {dur:>8} s {ticks:>8} ticks"
-        if self.status == "incomplete":
+        if self.status in ("incomplete", "damaged"):
             return f"{text}  ({self.problem})"
         rmse = ", ".join(fmt(x, ".2f") for x in self.tracking_rmse_deg or ())
         return f"{text}  late p99 {fmt(self.late_p99_s, '.0f', 1e6)} us  RMSE [{rmse}] deg"
@@ -374,15 +376,23 @@ def session_info(session_dir: Path) -> SessionInfo:
     else:
         loop = s["loop"] if isinstance(s.get("loop"), dict) else {}
         rmse = s.get("tracking_rmse_deg")
+        status = str(s.get("status", "complete"))
+        # A recorder whose control process died closes the session itself, marked incomplete
+        # with the reason: the operator's note after a crash says it rather than "no summary".
+        why = "" if status == "complete" else str(s.get("error") or s.get("stopped_by") or "")
+        torn = _damaged_parts(path, s.get("signals_parts"))
+        if torn:  # the summary is whole but a part was damaged after it was written
+            status, why = "damaged", torn
         return SessionInfo(
             name=path.name,
             path=path,
             mode=str(s.get("mode", mode)),
-            status=str(s.get("status", "complete")),
+            status=status,
             duration_s=_num(s.get("duration_s")),
             ticks=_int(s.get("ticks")),
             late_p99_s=_num(loop.get("late_p99_s")),
             tracking_rmse_deg=tuple(_num(x) for x in rmse) if isinstance(rmse, list) else None,
+            problem=why,
             found=found,
         )
     try:
@@ -400,6 +410,32 @@ def session_info(session_dir: Path) -> SessionInfo:
         problem=problem,
         found=found,
     )
+
+
+def _damaged_parts(path: Path, expected: Any) -> str:
+    """What is wrong with the part files of a closed session, or "" (cheap: no footer is parsed).
+
+    Each part is written whole and renamed into place, so a part without the Parquet magic at its
+    end, or a count other than the summary's, was damaged (or removed) after the session closed.
+    """
+    try:
+        parts = signal_parts(path)
+    except SessionError as e:
+        return e.message
+    for p in parts:
+        try:
+            with open(p, "rb") as f:
+                f.seek(0, 2)
+                size = f.tell()
+                f.seek(max(0, size - 4))
+                tail = f.read(4)
+        except OSError as e:
+            return f"{p}: unreadable: {e.strerror or e}"
+        if size < 12 or tail != b"PAR1":
+            return f"{p}: torn (no Parquet footer)"
+    if isinstance(expected, int) and not isinstance(expected, bool) and expected != len(parts):
+        return f"{path / SIGNALS_DIR}: {len(parts)} part files, the summary lists {expected}"
+    return ""
 
 
 def _num(x: Any) -> float | None:

@@ -17,7 +17,7 @@ from typing import Any, Literal
 from exoapp.backends.can.load import BusLoad, Stream
 from exoapp.backends.can.protocol import MitRanges
 from exoapp.config import AppConfig, CanDeviceConfig
-from exoapp.errors import ConfigError
+from exoapp.errors import BackendError, ConfigError
 
 DBC_PATH = Path(__file__).with_name("sensor_node.dbc")
 SYNC_ID = 0x080
@@ -27,12 +27,37 @@ N_BUSES = 3
 _session_ids = itertools.count(1)
 
 
+def load_dbc(path: Path | str) -> Any:
+    """A sensor-node DBC file as a cantools database; BackendError naming the file otherwise.
+
+    Why the checks: the layout schedules every frame but the SYNC by its cycle time, so a DBC that
+    parses but has no such frame (or one without a cycle time) would fail later, in arithmetic on
+    None, instead of saying which file is wrong.
+    """
+    import cantools
+
+    p = Path(path)
+    hint = "restore exoapp/backends/can/sensor_node.dbc (reinstall exoapp) or fix the file"
+    try:
+        db: Any = cantools.database.load_file(str(p), database_format="dbc")
+    except FileNotFoundError:
+        raise BackendError(f"{p}: DBC file not found", hint=hint) from None
+    except (cantools.database.UnsupportedDatabaseFormatError, OSError, ValueError, UnicodeError) as e:
+        first = (str(e).strip().splitlines() or ["no detail"])[0][:200]
+        raise BackendError(f"{p}: not a readable DBC file ({type(e).__name__}: {first})", hint=hint) from None
+    frames = [m for m in db.messages if m.frame_id != SYNC_ID]
+    if not frames:
+        raise BackendError(f"{p}: the DBC has no sensor-node frames", hint=hint)
+    for m in frames:
+        if not isinstance(m.cycle_time, (int, float)) or m.cycle_time <= 0:
+            raise BackendError(f"{p}: frame {m.name} has no cycle time (GenMsgCycleTime)", hint=hint)
+    return db
+
+
 @cache
 def sensor_node_db() -> Any:
     """The sensor node's frames, from its DBC file (cantools)."""
-    import cantools
-
-    return cantools.database.load_file(str(DBC_PATH))
+    return load_dbc(DBC_PATH)
 
 
 @dataclass(frozen=True)
