@@ -275,11 +275,6 @@ def test_malformed_urdf_and_wrong_joint_count() -> None:
             assert "\n" not in str(e.value) and e.value.hint
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 10): SessionWriter.create writes the folder before the URDF is checked "
-    "(exoapp/sessions/recorder.py); validate_urdf(urdf_text) first fixes it",
-)
 def test_a_session_with_a_malformed_urdf_leaves_no_folder(tmp_path: Path) -> None:
     from exoapp.errors import ExoappError
     from exoapp.sessions.recorder import SessionWriter

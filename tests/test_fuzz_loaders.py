@@ -232,13 +232,6 @@ small_values = st.one_of(
 )  # fmt: skip
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 10): the model loaders build from the metadata outside "
-    "exoapp.learn.weights.arch_errors (a TypeError, ValueError or RuntimeError names no file); "
-    "wrapping from_dict/build/check_state/cls(...) of predict/diffusion.py, predict/cnn_lstm.py, "
-    "detect/diffusion.py and detect/vae.py in `with arch_errors(path):` makes this pass",
-)
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow],
           phases=[Phase.explicit, Phase.reuse, Phase.generate])  # fmt: skip
 @given(st.sampled_from(["detector", "predictor", "vae", "cnn_lstm"]), st.text(max_size=4), small_values,

@@ -320,21 +320,22 @@ class AnomalyDetector(_ScorerBase):
         seed: int = 0,
     ) -> AnomalyDetector:
         """``ddim_steps`` 0: the number the weights were calibrated with (``arch["ddim_steps"]``)."""
-        from exoapp.learn.weights import check_state, load_weights
+        from exoapp.learn.weights import arch_errors, check_state, load_weights
 
         tensors, arch = load_weights(path, kind=KIND)
-        ddim_steps = ddim_steps or int(arch.get("ddim_steps", 10))
-        model = build(arch)
-        check_state(model, tensors, path)
-        return cls(
-            model,
-            arch,
-            path=Path(path),
-            ddim_steps=ddim_steps,
-            fixed_noise=fixed_noise,
-            threads=threads,
-            seed=seed,
-        )
+        with arch_errors(path):
+            ddim_steps = ddim_steps or int(arch.get("ddim_steps", 10))
+            model = build(arch)
+            check_state(model, tensors, path)
+            return cls(
+                model,
+                arch,
+                path=Path(path),
+                ddim_steps=ddim_steps,
+                fixed_noise=fixed_noise,
+                threads=threads,
+                seed=seed,
+            )
 
     def _raw(self, x: torch.Tensor) -> torch.Tensor:
         noise = None if self.fixed_noise else torch.randn(self.model.noise.shape, generator=self._gen)

@@ -90,12 +90,13 @@ class VaeDetector(_ScorerBase):
 
     @classmethod
     def load(cls, path: Path | str, *, threads: int | None = None, **_: Any) -> VaeDetector:
-        from exoapp.learn.weights import check_state, load_weights
+        from exoapp.learn.weights import arch_errors, check_state, load_weights
 
         tensors, arch = load_weights(path, kind=KIND)
-        model = build(arch)
-        check_state(model, tensors, path)
-        return cls(model, arch, Path(path), threads)
+        with arch_errors(path):
+            model = build(arch)
+            check_state(model, tensors, path)
+            return cls(model, arch, Path(path), threads)
 
     def _raw(self, x: torch.Tensor) -> torch.Tensor:
         return self.model.raw_scores(x)

@@ -114,12 +114,13 @@ class CnnLstmPredictor:
 
     @classmethod
     def load(cls, path: Path | str) -> CnnLstmPredictor:
-        from exoapp.learn.weights import check_state, load_card, load_weights
+        from exoapp.learn.weights import arch_errors, check_state, load_card, load_weights
 
         tensors, arch_d = load_weights(path, kind=KIND)
-        net = CnnLstmNet(CnnLstmArch.from_dict(arch_d))
-        check_state(net, tensors, path)
-        self = cls(net)
+        with arch_errors(path):
+            net = CnnLstmNet(CnnLstmArch.from_dict(arch_d))
+            check_state(net, tensors, path)
+            self = cls(net)
         self.path = Path(path)
         self.card = load_card(path)
         return self

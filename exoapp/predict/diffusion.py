@@ -270,12 +270,13 @@ class IntentionPredictor:
         cls, path: Path | str, *, samples: int = 32, ddim_steps: int | None = None, seed: int = 0
     ) -> IntentionPredictor:
         """Weights from ``exoapp train predictor``; WeightsError when missing, damaged or not ours."""
-        from exoapp.learn.weights import check_state, load_card, load_weights
+        from exoapp.learn.weights import arch_errors, check_state, load_card, load_weights
 
         tensors, arch_d = load_weights(path, kind=KIND)
-        net = DiffusionNet(DiffusionArch.from_dict(arch_d))
-        check_state(net, tensors, path)
-        self = cls(net, samples=samples, ddim_steps=ddim_steps, seed=seed)
+        with arch_errors(path):
+            net = DiffusionNet(DiffusionArch.from_dict(arch_d))
+            check_state(net, tensors, path)
+            self = cls(net, samples=samples, ddim_steps=ddim_steps, seed=seed)
         self.path = Path(path)
         self.card = load_card(path)
         return self

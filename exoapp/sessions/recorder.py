@@ -573,6 +573,15 @@ class SessionWriter:
             stats = SummaryAccumulator(q_limits_rad)
         except ValueError as e:
             raise SessionError(str(e)) from None
+        from exoapp.errors import RobotModelError
+        from exoapp.robot.urdf import JOINT_NAMES, validate_urdf
+
+        # Before the folder exists, so that a bad model leaves nothing half-made. A session's URDF
+        # has joint 0 locked (fixed) at its setting, or all six joints movable.
+        try:
+            validate_urdf(urdf_text, "the session's URDF", JOINT_NAMES[1:])
+        except RobotModelError:
+            validate_urdf(urdf_text, "the session's URDF")
         root = Path(root)
         try:
             path = _make_folder(root, mode, now or _dt.datetime.now())
