@@ -224,6 +224,8 @@ BAD_DATA = {
     ),
     "npz: not a zip": ("trial.npz", b"PK\x03\x04 torn", "cannot read as .npz"),
     "npz: no q": ("trial.npz", None, "missing array"),
+    # Junk is not offered to the pickle loader, and the message never suggests allow_pickle=True.
+    "npz: junk bytes": ("trial.npz", b"\x80\x04junk that is no archive", "not an .npz file"),
 }
 
 
@@ -244,7 +246,7 @@ def test_bad_data_for_eval_predictor(tmp_path: Path, case: str) -> None:
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert res.exit_code == 2, res.output
     assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], res.output
-    assert str(f) in lines[0] and "Traceback" not in res.output
+    assert str(f) in lines[0] and "Traceback" not in res.output and "pickle" not in res.output
     assert _listing(folder) == before
 
 

@@ -305,6 +305,20 @@ def load_npz(path: Path | str, *, clip: bool = False) -> Trial:
     """An ``.npz`` holding ``t`` (s, N, strictly increasing) and ``q`` (rad, N x 5), validated."""
     path = Path(path)
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except FileNotFoundError:
+        raise DataError(f"{path}: not found", hint="check the path") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read: {e.strerror or e}") from None
+    if magic != b"PK\x03\x04":
+        # Anything else np.load would try as a pickle and answer "pickled (object) data ... pass
+        # allow_pickle=True": misleading, and advice never to follow for a file one received.
+        raise DataError(
+            f"{path}: not an .npz file (it does not start as a zip archive)",
+            hint="expected an .npz with arrays t (s, N) and q (rad, N x 5), written by numpy.savez",
+        )
+    try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in ("t", "q") if k not in z.files]
             if missing:
