@@ -191,11 +191,6 @@ def test_bad_predictor_weights_of_a_mirroring_session(tmp_path: Path, case: str)
     assert _listing(weights.parent) == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 10): the mirroring mode loads predictor=PATH in enter(), after the recorder "
-    "made the session folder; loading it in check_options (or before the recorder starts) fixes it",
-)
 def test_bad_predictor_weights_leave_no_session_folder(tmp_path: Path) -> None:
     weights, _ = _bad_weights(tmp_path, "corrupt", "predictor")
     _, _, sessions = _run(tmp_path, "--mode", "mirror", "--option", f"predictor={weights}")

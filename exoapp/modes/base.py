@@ -11,6 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
@@ -97,6 +98,12 @@ class Mode(ABC):
 
             key = next(iter(options))
             raise ConfigError(f"option {key}", f"mode {cls.name!r} takes no options")
+
+    def prepare(self, cfg: AppConfig, options: dict[str, Any], sessions_dir: Path | None = None) -> None:
+        """Load what a bad input file can break (weights, a patient profile), before the session
+        folder exists: a failure here (raise an ExoappError naming the file) leaves nothing
+        written. Called once, after ``check_options`` and before ``enter``; ``sessions_dir`` is the
+        sessions root the run records into. The default loads nothing."""
 
     @abstractmethod
     def enter(self, ctx: ModeContext) -> None:

@@ -183,6 +183,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
         from exoapp.detect.live import from_config as _live_detector
 
         live_detector = _live_detector(cfg)
+    mode.prepare(cfg, opts.mode_options, Path(opts.sessions_dir))  # weights, profiles: before writing
     with open_backend(opts, cfg, scenario, opts.seed, q0) as backend:
         recorder = RecorderProcess(
             capacity=int(cfg.recorder.ring_s * cfg.loop.rate_hz),

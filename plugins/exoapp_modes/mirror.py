@@ -127,14 +127,21 @@ class MirrorPlanner:
     """Steps 3-6 of the chain: history -> prediction -> Algorithm 1 -> the QP. Runs inline (``--fast``,
     or a ``planner=thread`` option) or in a worker process (``--realtime``: ``worker_factory``)."""
 
-    def __init__(self, cfg: AppConfig, o: dict[str, Any], q0: np.ndarray, log_event: Any) -> None:
+    def __init__(
+        self,
+        cfg: AppConfig,
+        o: dict[str, Any],
+        q0: np.ndarray,
+        log_event: Any,
+        predictor: Predictor | None = None,
+    ) -> None:
         self.cfg = cfg
         self.log_event = log_event
         self.q_min = np.asarray(o["q_min"], dtype=float)
         self.q_max = np.asarray(o["q_max"], dtype=float)
         self.eps = float(o["epsilon"])
         self.stale_s = float(o["stale_s"])
-        self.predictor = load_predictor(str(o["predictor"]), cfg, log_event)
+        self.predictor = predictor or load_predictor(str(o["predictor"]), cfg, log_event)
         self.rate = float(self.predictor.rate_hz)
         self.n_past = int(self.predictor.n_past)
         self.refiner = Refiner(cfg, q0, log_event=log_event, q_min=self.q_min, q_max=self.q_max)
@@ -319,6 +326,21 @@ class MirrorMode(Mode):
         if not isinstance(p, str) or not p:
             raise ModeError(f"mirror: option predictor: expected a name or a path, got {p!r}")
 
+    def prepare(self, cfg: AppConfig, options: dict[str, Any], sessions_dir: Path | None = None) -> None:
+        """Load the predictor before the session folder exists: bad weights stop the run with one
+        line and leave nothing written. Its log lines wait for ``enter``'s event log."""
+        self._prepared_log: list[tuple[str, str]] = []
+        self._predictor: Predictor | None = load_predictor(
+            str(options.get("predictor", "auto")),
+            cfg,
+            lambda kind, message, **_: self._prepared_log.append((kind, message)),
+        )
+
+    def _take_predictor(self) -> Predictor | None:
+        """The predictor prepare() loaded (None if prepare() was not called), handed over once."""
+        pred, self._predictor = getattr(self, "_predictor", None), None
+        return pred
+
     def enter(self, ctx: ModeContext) -> None:
         o = ctx.options
         self.check_options(o)
@@ -369,9 +391,13 @@ class MirrorMode(Mode):
             "predictor": self.predictor_choice,
             "inject": o.get("inject"),
         }
+        for kind, message in getattr(self, "_prepared_log", ()):
+            ctx.log_event(kind, message)
         if self.in_process:
             from exoapp.config import to_dict
             from exoapp.runtime.worker_proc import ProcessWorker
+
+            self._take_predictor()  # checked by prepare(); the worker process loads its own
 
             inbox, outbox = _mailboxes(self.n_knots)
             self.proc = ProcessWorker(
@@ -396,7 +422,7 @@ class MirrorMode(Mode):
             predictor_name = "in worker process"
         else:
             self.proc = None
-            self.planner = MirrorPlanner(cfg, popts, q0, ctx.log_event)
+            self.planner = MirrorPlanner(cfg, popts, q0, ctx.log_event, predictor=self._take_predictor())
             self.h_t = np.full(HISTORY, -math.inf)
             self.h_q = np.zeros((HISTORY, 5))
             ctx.add_worker(Worker("mirror-plan", self.dt_plan, self._plan_inline))
