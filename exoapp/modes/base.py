@@ -8,6 +8,7 @@ the mode registers in ``enter`` and whose results it reads by reference swap.
 
 from __future__ import annotations
 
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -81,6 +82,38 @@ class ModeContext:
     # True under --realtime (wall clock, workers as threads); False under --fast (sim clock, workers
     # inline). A mode may move heavy work to a process only in realtime (docs/runtime.md).
     realtime: bool = False
+    # The control loop's stop event (``ControlLoop.stop_event``, checked at the top of every tick),
+    # which ``request_stop`` sets. None: the event of the loop whose ``add_worker`` this context
+    # carries (run_session passes ``loop.add_worker``), else a private one (a context built by hand).
+    stop_event: threading.Event | None = None
+    _stop_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+    _stop_reason: str | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.stop_event is None:
+            loop = getattr(self.add_worker, "__self__", None)
+            ev = getattr(loop, "stop_event", None)
+            self.stop_event = ev if isinstance(ev, threading.Event) else threading.Event()
+
+    def request_stop(self, why: str) -> None:
+        """Ask for a normal end of the session, because the mode is done (not a fault: a fault
+        raises in ``step`` or a worker). The loop begins its safe stop at the next tick boundary
+        (the drives ramp down, the files are completed, status "complete", ``stopped_by`` "stop
+        requested"), and a ``mode.stop_requested`` event records ``why``. Thread-safe and cheap (an
+        uncontended lock and an event), so ``step`` and workers may call it; only the first call
+        counts."""
+        with self._stop_lock:
+            if self._stop_reason is not None:
+                return
+            self._stop_reason = why
+        self.log_event("mode.stop_requested", why)
+        assert self.stop_event is not None  # set in __post_init__
+        self.stop_event.set()
+
+    @property
+    def stop_requested(self) -> str | None:
+        """The reason given to ``request_stop``, or None while nobody asked."""
+        return self._stop_reason
 
 
 class Mode(ABC):
@@ -104,6 +137,7 @@ class Mode(ABC):
         folder exists: a failure here (raise an ExoappError naming the file) leaves nothing
         written. Called once, after ``check_options`` and before ``enter``; ``sessions_dir`` is the
         sessions root the run records into. The default loads nothing."""
+        return None
 
     @abstractmethod
     def enter(self, ctx: ModeContext) -> None:

@@ -243,6 +243,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 in_control=lambda: safety.state <= State.CLAMPED,
                 realtime=opts.realtime,
                 detector=live_detector,
+                stop_event=loop.stop_event,  # ModeContext.request_stop
             )
             mode.enter(ctx)
 
