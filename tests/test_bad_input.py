@@ -362,7 +362,7 @@ def _profile_dir(tmp_path: Path, case: str) -> tuple[Path, Path, bytes]:
 def test_exoapp_patients_lists_a_damaged_profile_in_one_line(tmp_path: Path, case: str) -> None:
     folder, path, content = _profile_dir(tmp_path, case)
     res = CliRunner().invoke(app, ["patients", "--profiles", str(folder)])
-    assert "Traceback" not in res.output and res.exception is None, res.output
+    assert "Traceback" not in res.output and res.exit_code == 1, res.output  # listed, and non-zero
     (row,) = [ln for ln in res.output.splitlines() if ln.startswith("P1")]
     assert "unreadable" in row and BAD_PROFILES[case][1] in row and str(path) in row, row
     assert path.read_bytes() == content and [p.name for p in folder.iterdir()] == ["P1.json"]
@@ -381,11 +381,6 @@ def test_passive_session_refuses_a_damaged_profile(tmp_path: Path, case: str) ->
     assert [p.name for p in folder.iterdir()] == ["P1.json"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 10): the passive mode loads the profile in enter(), after the recorder made "
-    "the session folder; loading it before the recorder starts fixes it",
-)
 def test_a_damaged_profile_leaves_no_session_folder(tmp_path: Path) -> None:
     folder, _, _ = _profile_dir(tmp_path, "truncated JSON")
     cfg = tmp_path / "passive.toml"

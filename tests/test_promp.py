@@ -210,3 +210,16 @@ def test_a_profile_survives_sigkill_during_saves(tmp_path: Path) -> None:
         p.wait()
         st = PatientProfile.load(tmp_path, "P020").state
         assert st is not None and st["n"] >= -1
+
+
+def test_profiles_follow_the_sessions_root_unless_a_folder_is_configured(tmp_path: Path) -> None:
+    from exoapp.config import AppConfig
+    from exoapp.promp.profile import DEFAULT_DIR, profiles_root
+
+    assert AppConfig().passive.profiles_dir == DEFAULT_DIR  # the default this function recognizes
+    # The default: patients/ inside whatever sessions root the run records into.
+    assert profiles_root(DEFAULT_DIR, tmp_path / "elsewhere") == tmp_path / "elsewhere" / "patients"
+    assert profiles_root("", tmp_path) == tmp_path / "patients"
+    assert profiles_root(DEFAULT_DIR, None) == Path("sessions") / "patients"
+    # A folder named in the config wins over the sessions root.
+    assert profiles_root(tmp_path / "clinic", tmp_path / "elsewhere") == tmp_path / "clinic"

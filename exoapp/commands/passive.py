@@ -32,6 +32,10 @@ def passive_cmd(
     config: Annotated[
         Path | None, typer.Option(help="config TOML for every session (docs/config.md), e.g. the detector's")
     ] = None,
+    fit: Annotated[
+        str,
+        typer.Option(help="what each cost is attached to: desired (q_d), reference (q_r), measured (q)"),
+    ] = "desired",
     sessions: Annotated[
         Path | None, typer.Option(help="keep the two sessions in this folder (default: a temporary one)")
     ] = None,
@@ -43,6 +47,8 @@ def passive_cmd(
 
     if score not in ("proxy", "auto", "none"):
         fail(ExoappError(f"--score {score!r}: expected proxy, auto or none"))
+    if fit not in ("desired", "reference", "measured"):
+        fail(ExoappError(f"--fit {fit!r}: expected desired, reference or measured"))
     try:
         with session_bars(quiet or as_json) as bar:
             res = run(
@@ -51,6 +57,7 @@ def passive_cmd(
                 max_iterations=max_iterations,
                 n_explore=n_explore,
                 score=score,
+                fit=fit,
                 config=config,
                 sessions_dir=sessions,
                 progress=(lambda t, total: bar("passive (2 sessions)", t, total)) if bar else None,
@@ -62,10 +69,12 @@ def passive_cmd(
         typer.echo(json.dumps(res, indent=2))
         return
     w, wo = res["with_refinement"], res["without_refinement"]
-    typer.echo(f"passive following, seed {seed}, score {score}, scenario {res['scenario']}")
+    typer.echo(f"passive following, seed {seed}, score {score}, fit {fit}, scenario {res['scenario']}")
     typer.echo(f"{'':28}{'with refinement':>18}{'without':>12}{'paper (with/without)':>24}")
     it_w, it_wo = _f(w["iterations"], "d"), _f(wo["iterations"], "d")
     typer.echo(f"{'iterations (kept restart)':28}{it_w:>18}{it_wo:>12}{'55 / 67':>24}")
+    tot_w, tot_wo = _f(w.get("total_iterations"), "d"), _f(wo.get("total_iterations"), "d")
+    typer.echo(f"{'iterations (all restarts)':28}{tot_w:>18}{tot_wo:>12}{'':>24}")
     typer.echo(
         f"{'final spread (deg)':28}{_f(w['spread_deg']):>18}{_f(wo['spread_deg']):>12}{'narrower with':>24}"
     )
@@ -93,17 +102,22 @@ def patients_cmd(
 
     root = profiles or Path(AppConfig().passive.profiles_dir)
     rows = list_profiles(root)
+    bad = [r["patient"] for r in rows if "error" in r]
     if as_json:
         typer.echo(json.dumps(rows, indent=2))
-        return
-    if not rows:
+    elif not rows:
         typer.echo(f"no patient profiles in {root} (start one: exoapp run --mode passive --patient ID)")
-        return
-    typer.echo(f"{'patient':16}{'sessions':>9}{'repetitions':>13}  {'phase':10}{'iterations':>11}  updated")
-    for r in rows:
-        if "error" in r:
-            typer.echo(f"{r['patient']:16}  unreadable: {r['error']}")
-            continue
-        it = "-" if r["iterations"] is None else str(r["iterations"])
-        counts = f"{r['sessions']:>9}{r['repetitions']:>13}"
-        typer.echo(f"{r['patient']:16}{counts}  {r['phase']:10}{it:>11}  {r['updated']}")
+    else:
+        head = f"{'patient':16}{'sessions':>9}{'repetitions':>13}  {'phase':10}{'iterations':>11}  updated"
+        typer.echo(head)
+        for r in rows:
+            if "error" in r:
+                typer.echo(f"{r['patient']:16}  unreadable: {r['error']}")
+                continue
+            it = "-" if r["iterations"] is None else str(r["iterations"])
+            counts = f"{r['sessions']:>9}{r['repetitions']:>13}"
+            typer.echo(f"{r['patient']:16}{counts}  {r['phase']:10}{it:>11}  {r['updated']}")
+    if bad:  # listed above (or in the JSON), each with its reason; the exit status tells a script
+        msg = f"{len(bad)} of {len(rows)} profiles unreadable: {', '.join(bad)}"
+        typer.secho(msg, fg=typer.colors.RED, err=True)
+        raise typer.Exit(1)

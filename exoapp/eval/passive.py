@@ -8,7 +8,8 @@ Algorithm 3 for a new patient (exploration N_s, improvement, restarts), so nothi
 between the two. Per session the figures are
 
 * the iterations to converge: repetitions of the kept restart, exploration included (the paper's
-  count: 55 with refinement, 67 without), and those of every restart;
+  count: 55 with refinement, 67 without), those of every restart, and the total the whole
+  individualization took (the exploration once, then every restart's improvement);
 * the final spread: the mean std of the kept distribution's trajectory over the lift and the task
   joints, conditioned on the start pose (deg, Figure 19's band);
 * tracking RMSE, mean anomaly score and cost (33), each averaged over the lifts of the
@@ -16,9 +17,10 @@ between the two. Per session the figures are
   assistance (the demonstrations' mean, played without refinement, measured at the start of the
   same session), as in Figure 20.
 
-The anomaly score is the mode's ``score`` option: ``proxy`` by default, because no trained
-detector ships with the repository; ``auto`` uses the live detector when ``detector.enabled`` is
-set in the config and its weights load. The two sessions run in two processes at once.
+The anomaly score is the mode's ``score`` option: ``proxy`` by default (the stand-in of
+docs/passive.md, which needs no model); ``auto`` uses the live detector when ``detector.enabled``
+is set in the config and its weights load (the diffusion detector's, weights/detector.safetensors,
+or the VAE baseline's). The two sessions run in two processes at once.
 """
 
 from __future__ import annotations
@@ -32,11 +34,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from exoapp.config import AppConfig
 
 SCENARIO = "severe-raise"
 PAPER = {"iterations_with_refinement": 55, "iterations_without_refinement": 67}
 STOP_MARGIN_S = 2.0  # the safe stop at the end of a session, and a little more
+# A lift is counted anomalous when its mean score exceeds this: with the detector, w(s) of eq. (40)
+# is at its floor from s ≈ 0.45 (docs/detector.md); the proxy has its own scale (baseline ≈ 0.5).
+ANOMALOUS_S = 0.45
 
 
 def planned_cycles(pc: Any) -> int:
@@ -56,11 +63,13 @@ def _arm(
     max_sessions: int,
     progress: Any,
     config: str | None = None,
+    fit: str = "desired",
 ) -> None:
     """One arm in a child process: a new patient's profile carried through sessions of
     ``chunk_cycles`` repetitions until the individualized assistance has been measured (the
-    paper's daily-session pattern; it also keeps a session from idling after convergence).
-    Writes <root>/arm-<refine>.json with the session folders."""
+    paper's daily-session pattern); the mode ends the last session itself once that assistance
+    has been measured (``stop_when_done``). Writes <root>/arm-<refine>.json with the session
+    folders."""
     from exoapp.runtime.session import RunOptions, run_session
 
     out = Path(root) / f"arm-{int(refine)}.json"
@@ -84,7 +93,13 @@ def _arm(
                     duration_s=duration_s,
                     seed=seed + len(sessions),
                     sessions_dir=arm_dir / "sessions",
-                    mode_options={"refine": refine, "score": score, "patient": "EVAL"},
+                    mode_options={
+                        "refine": refine,
+                        "score": score,
+                        "patient": "EVAL",
+                        "fit": fit,
+                        "stop_when_done": True,
+                    },
                     overrides=over,
                     config=Path(config) if config else None,
                 ),
@@ -93,10 +108,11 @@ def _arm(
             done_s += duration_s
             sessions.append(str(p))
             summ = json.loads((p / "summary.json").read_text())
-            if summ.get("stopped_by") and "end of session" not in str(summ["stopped_by"]):
-                raise RuntimeError(f"session {p} stopped early: {summ['stopped_by']}")
             ps = summ["mode_summary"]["passive"]
-            if ps["individualization"]["phase"] == "done" and ps.get("individualized"):
+            by = summ.get("stopped_by")
+            if by and "end of session" not in str(by) and not ps.get("stop_requested"):
+                raise RuntimeError(f"session {p} stopped early: {by}")
+            if ps.get("stop_requested"):  # every lift of the individualized assistance measured
                 break
         out.write_text(json.dumps({"sessions": sessions}))
     except BaseException as e:  # reported by the parent
@@ -104,17 +120,25 @@ def _arm(
         raise
 
 
-def figures(first: dict[str, Any], last: dict[str, Any], n_sessions: int) -> dict[str, Any]:
-    """The experiment's figures from an arm's first and last ``mode_summary.passive``: the
-    original assistance is measured in the first session, the individualized one in the last."""
+def figures(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """The experiment's figures from an arm's ``mode_summary.passive`` of every session, in order:
+    the original assistance is measured in the first session, the individualized one in the last,
+    Algorithm 3's repetitions in all of them."""
+    first, last = summaries[0], summaries[-1]
     ind = last["individualization"]
     base, final = first.get("original"), last.get("individualized")
     norm = None
     if base and final:
         norm = {k: (final[k] / base[k] if base[k] > 0 else None) for k in ("rmse_deg", "score", "cost")}
+    its = [r["iterations"] for r in ind.get("restarts", [])]
+    n_s = int(ind.get("explored", 0))
     return {
         "iterations": ind.get("iterations"),
-        "restart_iterations": [r["iterations"] for r in ind.get("restarts", [])],
+        # Every repetition of Algorithm 3 the individualization took: the shared exploration once,
+        # then each restart's improvement (another reading of the paper's "the experiment spanned
+        # 55 / 67 iterations").
+        "total_iterations": n_s + sum(i - n_s for i in its) if its else None,
+        "restart_iterations": its,
         "restart_converged": [r["converged"] for r in ind.get("restarts", [])],
         "restart_spread_deg": [r["spread_deg"] for r in ind.get("restarts", [])],
         "kept_restart": ind.get("best"),
@@ -123,7 +147,26 @@ def figures(first: dict[str, Any], last: dict[str, Any], n_sessions: int) -> dic
         "individualized": final,
         "normalized": norm,
         "score_scale": last.get("score_scale"),
-        "sessions": n_sessions,
+        "sessions": len(summaries),
+        "lifts": _lifts([c for s in summaries for c in s.get("cycles", []) if c.get("kind") == "learn"]),
+    }
+
+
+def _lifts(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """What Algorithm 3's lifts looked like: how many, how many were anomalous by the score's own
+    scale (mean s above ANOMALOUS_S), how far the plan left the sampled reference (refinement)."""
+    if not rows:
+        return {"n": 0}
+    score = np.array([r["score"] for r in rows])
+    cost = np.array([r["cost"] for r in rows])
+    plan = np.array([r.get("plan_rmse_deg", math.nan) for r in rows])
+    return {
+        "n": len(rows),
+        "anomalous": int(np.sum(score > ANOMALOUS_S)),
+        "cost_median": float(np.median(cost)),
+        "cost_max": float(np.max(cost)),
+        "plan_rmse_deg_median": float(np.median(plan)),
+        "plan_max_deg": float(max(r.get("plan_max_deg", math.nan) for r in rows)),
     }
 
 
@@ -135,13 +178,15 @@ def run(
     n_explore: int | None = None,
     lift_s: float | None = None,
     score: str = "proxy",
+    fit: str = "desired",
     chunk_cycles: int = 20,
     config: Path | None = None,
     sessions_dir: Path | None = None,
     progress: Callable[[float, float], None] | None = None,
 ) -> dict[str, Any]:
     """Both arms (module docstring); ``progress(done_s, total_s)`` in simulated seconds. ``config``:
-    a config TOML for every session (e.g. ``[detector] enabled = true`` with ``score="auto"``)."""
+    a config TOML for every session (e.g. ``[detector] enabled = true`` with ``score="auto"``);
+    ``fit``: the mode's option of that name (what each cost is attached to, docs/passive.md)."""
     from exoapp.config import load_config
 
     cfg = load_config(config, {}) if config else AppConfig()
@@ -180,6 +225,7 @@ def run(
                     max_sessions,
                     values[r],
                     str(config) if config else None,
+                    fit,
                 ),
                 name=f"exoapp-eval-passive-{int(r)}",
             )
@@ -211,7 +257,7 @@ def run(
                 return json.loads((Path(p) / "summary.json").read_text())["mode_summary"]["passive"]
 
             arms[label] = {
-                **figures(mode_summary(ss[0]), mode_summary(ss[-1]), len(ss)),
+                **figures([mode_summary(p) for p in ss]),
                 "session_folders": ss,
             }
         w, wo = arms["with_refinement"], arms["without_refinement"]
@@ -231,6 +277,7 @@ def run(
             "seed": seed,
             "scenario": SCENARIO,
             "score": score,
+            "fit": fit,
             "config": str(config) if config else None,
             "passive": {
                 k: getattr(pc, k)

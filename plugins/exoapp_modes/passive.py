@@ -19,7 +19,9 @@ demonstrations' mean, conditioned on the start pose, played without refinement: 
 base of Figure 20; they also fix the score scale of eq. 33 for this patient); the exploration and
 improvement repetitions of Algorithm 3 with its restarts; ``eval_repetitions`` cycles of the
 individualized assistance (the kept distribution's mean, with refinement if on); then that
-assistance repeated until the session ends. A resumed patient profile skips what is done.
+assistance repeated until the session ends, or, with ``stop_when_done``, the session ends
+(``ModeContext.request_stop``) at the end of the cycle in which the individualized assistance
+has been measured, with the arm back at the start. A resumed patient profile skips what is done.
 
 The anomaly score s: the live detector's (``ctx.detector.score`` and ``grad_tau_e``) when one runs;
 else, with ``score=proxy``, a stand-in computed from the measured interaction torque on the task
@@ -34,8 +36,13 @@ first session on.
 Options (``--option key=value``): ``patient`` (profile id; ``exoapp run --patient ID``), ``refine``
 (default ``refinement.enabled``), ``seed`` (sampling seed; default: the session's), ``score``
 (``auto`` | ``proxy`` | ``none``), ``proxy_tau_Nm`` (τ_ref, default 1 N·m), ``fit`` (the trajectory
-eq. 35 is fitted to: ``desired`` (default), the q_d the robot was asked to follow, i.e. the refined
-plan, or q_r without refinement; ``measured``, the patient's actual q; docs/passive.md, "Choices").
+eq. 35 is fitted to, i.e. what the cost S is attached to in (36)-(37): ``desired`` (default), the
+q_d the robot was asked to follow, i.e. the refined plan (= q_r without refinement), so the
+distribution takes in what refinement made of each reference; ``reference``, the sampled q_r = Φω
+itself, whose cost S(q_r) it is (eq. 34's q_r^(i), and the Appendix's eq. 58, the weighted
+expectation of the sampled q_r); ``measured``, the patient's actual q; docs/passive.md,
+"Choices"), ``stop_when_done`` (end the session once the individualized
+assistance has been measured; default false: train on with it until the session's end).
 """
 
 from __future__ import annotations
@@ -48,15 +55,17 @@ from typing import Any
 import numpy as np
 
 from exoapp.backends.base import Sensors
+from exoapp.config import AppConfig
 from exoapp.control.impedance import weighting
 from exoapp.errors import DataError, ExoappError, ModeError
 from exoapp.modes.base import Mode, ModeContext, Reference, Worker
 from exoapp.promp.individualize import Individualizer, Settings
 from exoapp.promp.model import ProMP, basis, fit_weights
-from exoapp.promp.profile import PatientProfile, ProfileError, check_id
+from exoapp.promp.profile import PatientProfile, ProfileError, check_id, profiles_root
 from exoapp.refine.planner import Refiner
 
-OPTIONS = ("patient", "refine", "seed", "score", "proxy_tau_Nm", "fit")
+OPTIONS = ("patient", "refine", "seed", "score", "proxy_tau_Nm", "fit", "stop_when_done")
+FITS = ("desired", "reference", "measured")
 SCORES = ("auto", "proxy", "none")
 PROXY_TC_S = 0.5  # s, time constant of the proxy score's moving average
 MIN_IN_CONTROL = 0.99  # a lift counts only if the mode drove this fraction of its ticks
@@ -104,10 +113,53 @@ class PassiveMode(Mode):
             x = options["proxy_tau_Nm"]
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not 0 < x <= 100:
                 raise ModeError(f"passive: option proxy_tau_Nm: expected a number in (0, 100], got {x!r}")
-        if options.get("fit", "measured") not in ("measured", "desired"):
-            raise ModeError("passive: option fit: expected measured or desired")
+        if options.get("fit", "desired") not in FITS:
+            raise ModeError(f"passive: option fit: expected one of {', '.join(FITS)}")
+        if "stop_when_done" in options and not isinstance(options["stop_when_done"], bool):
+            raise ModeError(
+                f"passive: option stop_when_done: expected true or false, got {options['stop_when_done']!r}"
+            )
 
     # ------------------------------------------------------------------ setup
+    def prepare(self, cfg: AppConfig, options: dict[str, Any], sessions_dir: Path | None = None) -> None:
+        """Read the patient's profile before the session folder exists, so that a damaged one
+        stops the run with one line and nothing written. The profiles live beside the sessions
+        (``exoapp.promp.profile.profiles_root``), wherever ``--sessions`` puts them."""
+        self.sessions_dir = sessions_dir
+        self._read_profile(cfg, options)
+
+    def _read_profile(self, cfg: AppConfig, o: dict[str, Any]) -> None:
+        """The profile (``self.profile``) and, when it holds an individualization, that state
+        checked against the config (``self._resumed``); a fresh profile for a new patient."""
+        pc = cfg.passive
+        self.patient = str(o["patient"]) if "patient" in o else None
+        self.profiles_dir = profiles_root(pc.profiles_dir, getattr(self, "sessions_dir", None))
+        self.profile: PatientProfile | None = None
+        self._resumed: Individualizer | None = None
+        self._profile_read = True
+        if self.patient is None:
+            return
+        try:
+            self.profile = PatientProfile.load(self.profiles_dir, self.patient)
+        except ProfileError as e:
+            if "no profile" not in e.message:
+                raise ModeError(f"passive: {e.message}", hint=e.hint) from None
+            self.profile = PatientProfile(self.patient, created=_now())
+            return
+        if self.profile.state is None:
+            return
+        try:
+            ind = Individualizer.from_dict(self.profile.state)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModeError(f"passive: the profile of {self.patient} is damaged ({e})") from None
+        if ind.prior.n_joints != len(pc.joints) or ind.prior.n_basis != pc.n_basis:
+            raise ModeError(
+                f"passive: the profile of {self.patient} has {ind.prior.n_joints} joints x "
+                f"{ind.prior.n_basis} bases, the config {len(pc.joints)} x {pc.n_basis}",
+                hint="use the config the profile was made with",
+            )
+        self._resumed = ind
+
     def enter(self, ctx: ModeContext) -> None:
         o = ctx.options
         self.check_options(o)
@@ -126,6 +178,8 @@ class PassiveMode(Mode):
             self.score_src = "none"
         self.tau_ref = float(o.get("proxy_tau_Nm", 1.0))
         self.fit_to = str(o.get("fit", "desired"))
+        self.stop_when_done = bool(o.get("stop_when_done", False))
+        self.request_stop = ctx.request_stop
         self.rng = np.random.default_rng(int(o["seed"])) if "seed" in o else ctx.rng
         if any(j not in (1, 2, 3, 4, 5) for j in pc.joints) or len(set(pc.joints)) != len(pc.joints):
             raise ModeError(f"passive: passive.joints {pc.joints}: expected distinct joints among 1-5")
@@ -143,32 +197,15 @@ class PassiveMode(Mode):
             np.linspace(0, 1, self.n_lift + 1), pc.n_basis, pc.basis_width
         )
 
-        # The patient's profile, or a fresh start from the demonstrations.
-        self.patient = str(o["patient"]) if "patient" in o else None
-        self.profiles_dir = Path(pc.profiles_dir)
-        self.profile: PatientProfile | None = None
-        resumed = False
-        if self.patient is not None:
-            try:
-                self.profile = PatientProfile.load(self.profiles_dir, self.patient)
-                resumed = self.profile.state is not None
-            except ProfileError as e:
-                if "no profile" not in e.message:
-                    raise ModeError(f"passive: {e.message}", hint=e.hint) from None
-                self.profile = PatientProfile(self.patient, created=_now())
+        # The patient's profile (read by prepare(), before the session folder exists), or a fresh
+        # start from the demonstrations.
+        if not getattr(self, "_profile_read", False):  # enter() called without prepare()
+            self._read_profile(cfg, o)
+        resumed = self._resumed is not None
         start = self.q0[self.J]
         if resumed:
-            assert self.profile is not None and self.profile.state is not None
-            try:
-                self.ind = Individualizer.from_dict(self.profile.state)
-            except (KeyError, TypeError, ValueError) as e:
-                raise ModeError(f"passive: the profile of {self.patient} is damaged ({e})") from None
-            if self.ind.prior.n_joints != len(self.J) or self.ind.prior.n_basis != pc.n_basis:
-                raise ModeError(
-                    f"passive: the profile of {self.patient} has {self.ind.prior.n_joints} joints x "
-                    f"{self.ind.prior.n_basis} bases, the config {len(self.J)} x {pc.n_basis}",
-                    hint="use the config the profile was made with",
-                )
+            assert self._resumed is not None
+            self.ind = self._resumed
             moved = math.degrees(float(np.max(np.abs(self.ind.start - start))))
             if moved > 5.0:
                 ctx.log_event("passive.start_moved", f"start pose {moved:.1f} deg from last session's")
@@ -201,6 +238,10 @@ class PassiveMode(Mode):
         self.final_left = self.n_eval
         self.cycles: list[dict[str, Any]] = []
         self.repetitions = 0
+        self._base_e2: list[float] = []  # mean ‖e‖²_Q and mean s² of each original-assistance lift
+        self._base_s2: list[float] = []
+        self.measured = False  # the individualized assistance's last lift has been measured
+        self.stop_reason: str | None = None
 
         # Per-lift records (tick side writes, worker side reads after the lift).
         m = self.n_lift + 1
@@ -334,23 +375,32 @@ class PassiveMode(Mode):
             "rmse_deg": rmse_deg,
             "score": float(np.mean(s)),
         }
-        if cyc.kind == "baseline" and self.c_score is None and self.baseline_left == 0:
-            # The score's scale (eq. 33): over the original assistance's lifts, (c·s)² has the
-            # tracking term's mean. Measured on the last baseline lift of a fresh profile.
-            ms2 = float(np.mean(s**2))
-            self.c_score = math.sqrt(float(np.mean(e2)) / ms2) if ms2 > 0 else 0.0
+        if cyc.kind == "baseline" and self.c_score is None:
+            # The score's scale (eq. 33): over the original assistance's lifts of a fresh profile,
+            # (c·s)² has the tracking term's mean. Fixed once the last of them is measured.
+            self._base_e2.append(float(np.mean(e2)))
+            self._base_s2.append(float(np.mean(s**2)))
+            if self.baseline_left == 0:
+                ms2 = float(np.mean(self._base_s2))
+                self.c_score = math.sqrt(float(np.mean(self._base_e2)) / ms2) if ms2 > 0 else 0.0
         c = self.c_score if self.c_score is not None else 0.0
         cost = float(np.sum(e2 + (c * s) ** 2) * dt)
+        plan = self.r_qd - cyc.q  # how far the (refined) plan left the reference
+        row["plan_rmse_deg"] = math.degrees(math.sqrt(float(np.mean(plan**2))))
+        row["plan_max_deg"] = math.degrees(float(np.max(np.abs(plan))))
         row["cost"] = cost
         row["cost_tracking"] = float(np.sum(e2) * dt)
         row["score_sq_int"] = float(np.sum(s**2) * dt)
         if cyc.kind == "learn":
-            y = self.r_q if self.fit_to == "measured" else self.r_qd
-            idx = np.linspace(0, self.n_lift, self.pc.grid)
-            yg = np.stack(
-                [np.interp(idx, np.arange(self.n_lift + 1), y[:, j]) for j in range(len(self.J))], 1
-            )
-            omega = fit_weights(yg, self.pc.n_basis, ridge=self.pc.ridge, width=self.pc.basis_width)
+            if self.fit_to == "reference":
+                omega = cyc.omega  # the sampled ω: q_r = Φω exactly, so (35) would return it
+            else:
+                y = self.r_q if self.fit_to == "measured" else self.r_qd
+                idx = np.linspace(0, self.n_lift, self.pc.grid)
+                yg = np.stack(
+                    [np.interp(idx, np.arange(self.n_lift + 1), y[:, j]) for j in range(len(self.J))], 1
+                )
+                omega = fit_weights(yg, self.pc.n_basis, ridge=self.pc.ridge, width=self.pc.basis_width)
             h = self.ind.observe(omega, cost)
             row.update({k: h[k] for k in ("k", "phase", "restart", "change_deg", "converged") if k in h})
             if h.get("restart_done"):
@@ -367,6 +417,8 @@ class PassiveMode(Mode):
                         "passive.individualized",
                         f"kept restart {(self.ind.best or 0) + 1} of {len(self.ind.results)}",
                     )
+        if cyc.kind == "final" and self.final_left == 0:
+            self.measured = True  # step asks for the stop at the cycle's end (stop_when_done)
         self.cycles.append(row)
         self.repetitions += 1
         it = f" k={row['k']} ({row['phase']}, restart {row['restart'] + 1})" if "k" in row else ""
@@ -390,6 +442,10 @@ class PassiveMode(Mode):
             if self.cycle_index >= 0 and self.pending is not None:
                 self.cur = self.pending
                 self.pending = None
+            if self.measured and self.stop_when_done and self.stop_reason is None:
+                # The arm is back at the start: a clean place to end the session.
+                self.stop_reason = "passive: the individualized assistance has been measured"
+                self.request_stop(self.stop_reason)
             self.cycle_index = c
             self.processed = False
             self.r_ok[:] = False
@@ -448,6 +504,7 @@ class PassiveMode(Mode):
             "score_source": self.score_src,
             "score_scale": self.c_score,
             "fit": self.fit_to,
+            "stop_requested": self.stop_reason,
             "cycle_s": self.T_cycle,
             "repetitions": self.repetitions,
             "resumed_from": {"phase": self.start_phase, "k": self.start_k} if self.start_state else None,
