@@ -210,6 +210,8 @@ def test_a_profile_survives_sigkill_during_saves(tmp_path: Path) -> None:
         p.wait()
         st = PatientProfile.load(tmp_path, "P020").state
         assert st is not None and st["n"] >= -1
+        # The profile on disk is one whole save, the last one that finished: never a mixture.
+        assert st["pad"] == ([] if st["n"] == -1 else list(range(200000)))
 
 
 def test_profiles_follow_the_sessions_root_unless_a_folder_is_configured(tmp_path: Path) -> None:
