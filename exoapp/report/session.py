@@ -176,23 +176,35 @@ def _shade_common(ax: Any, d: _Data, legend: bool) -> None:
     plots.shade(ax, d.stopping, "#d62728", "safety stop / hold" if legend else None)
 
 
-def _fig_joints(d: _Data, path: Path) -> Path:
+def _fig_angles(
+    d: _Data,
+    path: Path,
+    series: tuple[tuple[np.ndarray, str, str, str], ...],
+    title: str,
+    shade_legend: bool,
+) -> Path:
+    """One panel per joint of angle signals (n x 5 rad: colour, label, line style), in degrees."""
     fig, axes = plots.figure(N_JOINTS, 1, height=1.7, sharex=True)
     for j in range(N_JOINTS):
         ax = axes[j, 0]
-        for y, colour, label, ls in (
-            (d.q_r[:, j], plots.REFERENCE, "q_r reference (mode)", "--"),
-            (d.q_d[:, j], plots.DESIRED, "q_d desired (refined)", "-"),
-            (d.q[:, j], plots.MEASURED, "q measured", "-"),
-        ):
-            ax.plot(*plots.envelope(d.t, _deg(y)), color=colour, lw=0.9, ls=ls, label=label)
-        _shade_common(ax, d, j == 0)
+        for y, colour, label, ls in series:
+            ax.plot(*plots.envelope(d.t, _deg(y[:, j])), color=colour, lw=0.9, ls=ls, label=label)
+        _shade_common(ax, d, shade_legend and j == 0)
         ax.set_ylabel(f"joint {j + 1} (deg)")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right", fontsize=8, ncols=4)
-    axes[0, 0].set_title("Joint angles: measured against desired and reference")
+    axes[0, 0].legend(loc="upper right", fontsize=8, ncols=len(series) + int(shade_legend))
+    axes[0, 0].set_title(title)
     axes[-1, 0].set_xlabel("time (s)")
     return plots.save(fig, path)
+
+
+def _fig_joints(d: _Data, path: Path) -> Path:
+    series = (
+        (d.q_r, plots.REFERENCE, "q_r reference (mode)", "--"),
+        (d.q_d, plots.DESIRED, "q_d desired (refined)", "-"),
+        (d.q, plots.MEASURED, "q measured", "-"),
+    )
+    return _fig_angles(d, path, series, "Joint angles: measured against desired and reference", True)
 
 
 def _fig_torque(d: _Data, path: Path) -> Path:
@@ -253,24 +265,12 @@ def _fig_safety(d: _Data, path: Path) -> Path:
 
 
 def _fig_mirror(d: _Data, path: Path) -> Path:
-    intent = d.q_h * MIRROR_SIGN
-    fig, axes = plots.figure(N_JOINTS, 1, height=1.6, sharex=True)
-    for j in range(N_JOINTS):
-        ax = axes[j, 0]
-        ax.plot(
-            *plots.envelope(d.t, _deg(intent[:, j])),
-            color=plots.HEALTHY,
-            lw=0.9,
-            label="healthy side, mirrored (intention)",
-        )
-        ax.plot(*plots.envelope(d.t, _deg(d.q[:, j])), color=plots.MEASURED, lw=0.9, label="affected side q")
-        _shade_common(ax, d, False)
-        ax.set_ylabel(f"joint {j + 1} (deg)")
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right", fontsize=8, ncols=2)
-    axes[0, 0].set_title("Mirroring: the healthy side's intention against the affected side")
-    axes[-1, 0].set_xlabel("time (s)")
-    return plots.save(fig, path)
+    series = (
+        (d.q_h * MIRROR_SIGN, plots.HEALTHY, "healthy side, mirrored (intention)", "-"),
+        (d.q, plots.MEASURED, "affected side q", "-"),
+    )
+    title = "Mirroring: the healthy side's intention against the affected side"
+    return _fig_angles(d, path, series, title, False)
 
 
 def _passive_lifts(
