@@ -134,6 +134,7 @@ def run(
     if s.get("safety_events"):
         typer.echo(f"  safety events: {len(s['safety_events'])} (see events.jsonl)")
     typer.echo(f"  view it: exoapp view {path}")
+    typer.echo(f"  report:  exoapp report {path}")
 
 
 def _fmt(x: Any, scale: float = 1.0, spec: str = ".2f") -> str:
