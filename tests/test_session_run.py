@@ -132,13 +132,11 @@ def _wait_for_rows(root: Path, rows: int, timeout: float = 60.0) -> Path:
     while time.monotonic() - t0 < timeout:
         dirs = [p for p in root.iterdir() if p.is_dir()] if root.exists() else []
         if dirs:
-            parts = readers.signal_parts(dirs[0])
-            if len(parts) >= 2:
-                try:
-                    if readers.read_signals(dirs[0]).num_rows >= rows:
-                        return dirs[0]
-                except Exception:
-                    pass
+            try:  # the folder appears before its signals.parquet/: either may not be there yet
+                if len(readers.signal_parts(dirs[0])) >= 2 and readers.read_signals(dirs[0]).num_rows >= rows:
+                    return dirs[0]
+            except Exception:
+                pass
         time.sleep(0.2)
     raise AssertionError("the run never got going")
 
