@@ -62,17 +62,26 @@ def _train(which: str, data: Path | None, out: Path, seed: int, split_seed: int,
     )
 
 
+# The options both training commands share (the diffusion predictor and its CNN-LSTM baseline).
+SplitSeedOpt = Annotated[int, typer.Option(help="seed of the 8:2:1 participant split")]
+EpochsOpt = Annotated[int, typer.Option(min=1)]
+BatchOpt = Annotated[int, typer.Option(min=1, help="windows per step and process")]
+LrOpt = Annotated[float, typer.Option(min=0.0, help="AdamW learning rate (cosine decay)")]
+RateOpt = Annotated[float, typer.Option(min=1.0, help="predictor rate (Hz); data is resampled")]
+ThreadsOpt = Annotated[int, typer.Option(min=1, help="torch CPU threads per process")]
+
+
 @train_app.command("predictor")
 def train_predictor(
     data: DataOpt = None,
     out: Annotated[Path, typer.Option(help="weights file to write")] = Path("weights/predictor.safetensors"),
     seed: Annotated[int, typer.Option(help="seed of initialisation, shuffling and diffusion noise")] = 0,
-    split_seed: Annotated[int, typer.Option(help="seed of the 8:2:1 participant split")] = 0,
-    epochs: Annotated[int, typer.Option(min=1)] = 40,
-    batch_size: Annotated[int, typer.Option(min=1, help="windows per step and process")] = 512,
-    lr: Annotated[float, typer.Option(min=0.0, help="AdamW learning rate (cosine decay)")] = 2e-3,
-    rate_hz: Annotated[float, typer.Option(min=1.0, help="predictor rate (Hz); data is resampled")] = 100.0,
-    threads: Annotated[int, typer.Option(min=1, help="torch CPU threads per process")] = 1,
+    split_seed: SplitSeedOpt = 0,
+    epochs: EpochsOpt = 40,
+    batch_size: BatchOpt = 512,
+    lr: LrOpt = 2e-3,
+    rate_hz: RateOpt = 100.0,
+    threads: ThreadsOpt = 1,
     d_model: Annotated[int, typer.Option(min=8, help="transformer width")] = 64,
     layers: Annotated[int, typer.Option(min=1, help="transformer layers")] = 2,
     gru_hidden: Annotated[int, typer.Option(min=4, help="context encoder (GRU) width")] = 64,
@@ -95,12 +104,12 @@ def train_cnn_lstm_cmd(
     data: DataOpt = None,
     out: Annotated[Path, typer.Option(help="weights file to write")] = Path("weights/cnn_lstm.safetensors"),
     seed: Annotated[int, typer.Option(help="seed of initialisation and shuffling")] = 0,
-    split_seed: Annotated[int, typer.Option(help="seed of the 8:2:1 participant split")] = 0,
-    epochs: Annotated[int, typer.Option(min=1)] = 40,
-    batch_size: Annotated[int, typer.Option(min=1, help="windows per step and process")] = 512,
-    lr: Annotated[float, typer.Option(min=0.0, help="AdamW learning rate (cosine decay)")] = 2e-3,
-    rate_hz: Annotated[float, typer.Option(min=1.0, help="predictor rate (Hz); data is resampled")] = 100.0,
-    threads: Annotated[int, typer.Option(min=1, help="torch CPU threads per process")] = 1,
+    split_seed: SplitSeedOpt = 0,
+    epochs: EpochsOpt = 40,
+    batch_size: BatchOpt = 512,
+    lr: LrOpt = 2e-3,
+    rate_hz: RateOpt = 100.0,
+    threads: ThreadsOpt = 1,
     channels: Annotated[int, typer.Option(min=1, help="Conv1d filters")] = 32,
     hidden: Annotated[int, typer.Option(min=1, help="LSTM units")] = 64,
     relative_input: Annotated[

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from exoapp.backends.sim.motion import MIRROR_SIGN  # the mirroring mode's own map
 from exoapp.config import TABLE3_Q_MAX_DEG, TABLE3_Q_MIN_DEG
 from exoapp.errors import SessionError
 from exoapp.report import plots
@@ -31,9 +32,6 @@ from exoapp.report.html import Page, fmt, fmt_joints
 from exoapp.sessions import readers
 
 N_JOINTS = 5
-# The mirroring mode's map from the healthy (left) arm's convention to the right arm's
-# (exoapp.backends.sim.motion.MIRROR_SIGN; repeated here to keep the report free of the simulator).
-MIRROR_SIGN = np.array([-1.0, 1.0, -1.0, 1.0, -1.0])
 SAFETY_STOPPING = 2  # exoapp.control.safety: 0 ok, 1 clamped, 2 stopping, 3 stopped
 MAX_EVENT_ROWS = 200
 REPORT_FILE = "index.html"
