@@ -18,7 +18,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +64,6 @@ class Report:
     figures: list[str]
     key: dict[str, Any]
     build_s: float = 0.0
-    warnings: list[str] = field(default_factory=list)
 
 
 def _stack(sig: dict[str, Any], name: str) -> np.ndarray:
