@@ -298,7 +298,8 @@ def damaged_sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, di
     good, summary, torn = sorted(p for p in root.iterdir() if p.is_dir())
     text = (summary / "summary.json").read_text()
     (summary / "summary.json").write_text(text[: len(text) // 2])
-    part = sorted((torn / "signals.parquet").iterdir())[1]
+    # A fast 1.5 s run may finish inside one flush period and write a single part: tear the last.
+    part = sorted((torn / "signals.parquet").glob("part-*.parquet"))[-1]
     data = part.read_bytes()
     part.write_bytes(data[: len(data) // 2])
     return root, {"good": good, "summary": summary, "torn": torn}
