@@ -288,7 +288,10 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def damaged_sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Path]]:
-    """Three 1.5 s sessions: one whole, one with a truncated summary.json, one with a torn part."""
+    """Three 1.5 s sessions: one whole, one with a truncated summary.json, one with a torn part.
+
+    The dict's ``"torn part"`` is the part that was torn.
+    """
     root = tmp_path_factory.mktemp("sessions")
     for _ in range(3):
         res = CliRunner().invoke(
@@ -302,7 +305,7 @@ def damaged_sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, di
     part = sorted((torn / "signals.parquet").glob("part-*.parquet"))[-1]
     data = part.read_bytes()
     part.write_bytes(data[: len(data) // 2])
-    return root, {"good": good, "summary": summary, "torn": torn}
+    return root, {"good": good, "summary": summary, "torn": torn, "torn part": part}
 
 
 def test_exoapp_sessions_names_each_damage(damaged_sessions: tuple[Path, dict[str, Path]]) -> None:
@@ -316,7 +319,7 @@ def test_exoapp_sessions_names_each_damage(damaged_sessions: tuple[Path, dict[st
     assert (
         " incomplete " in lines[s["summary"].name] and "summary.json: unreadable" in lines[s["summary"].name]
     )
-    assert " damaged " in lines[s["torn"].name] and "part-000001.parquet: torn" in lines[s["torn"].name]
+    assert " damaged " in lines[s["torn"].name] and f"{s['torn part'].name}: torn" in lines[s["torn"].name]
     assert _tree(root) == before
 
 
@@ -331,7 +334,7 @@ def test_report_on_a_damaged_session_is_one_line(
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert res.exit_code == 2, res.output
     assert len(lines) == 1 and lines[0].startswith("error: "), res.output
-    assert ("summary.json" if which == "summary" else "part-000001.parquet") in lines[0]
+    assert ("summary.json" if which == "summary" else s["torn part"].name) in lines[0]
     assert not out.exists() and _tree(root) == before
 
 
