@@ -45,6 +45,29 @@ def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
     }
 
 
+def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[str, Any]:
+    """Group missed deadlines (late by more than half a period) into episodes: misses fewer than
+    ``gap_ticks`` apart belong to one stall. Returns the count, the ticks per episode and the
+    median time between episode starts.
+
+    Why: one stall of a millisecond or two makes the tick it hits and the next one or two late
+    (the schedule is absolute), so the miss count alone does not say how often the machine stalled.
+    On this project's VM the bare loop's own stalls recur about 1.05 s apart; the same spacing in
+    exoapp's loop is the machine's signature, not exoapp's (docs/runtime.md).
+    """
+    idx = np.flatnonzero(np.asarray(late_s) > 0.5 * dt_s)
+    if idx.size == 0:
+        return {"episodes": 0, "misses_per_episode_max": 0, "median_spacing_s": None}
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(idx) >= gap_ticks) + 1))
+    sizes = np.diff(np.concatenate((starts, [idx.size])))
+    spacing = np.diff(idx[starts]) * dt_s
+    return {
+        "episodes": int(starts.size),
+        "misses_per_episode_max": int(sizes.max()),
+        "median_spacing_s": float(np.median(spacing)) if spacing.size else None,
+    }
+
+
 def bare_loop(
     duration_s: float,
     rate_hz: float = 1000.0,
@@ -90,6 +113,7 @@ def bare_loop(
         "ticks": n,
         "late_s": _pct(late),
         "missed": int(np.sum(late > 0.5 * dt)),
+        "miss_episodes": miss_episodes(late, dt),
         "rt_priority": rt_priority if got_priority["ok"] else 0,
     }
 
@@ -171,7 +195,22 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
             ring.drain()
         ring.push(rec.row)
 
+    from exoapp.backends.base import Command, DriveMode
+    from exoapp.backends.sim.backend import SimBackend
+
+    sim = SimBackend(cfg, q0=s.q.copy(), seed=0)
+    sim.enable()
+    cmd = Command(u=dyn.gravity(s.q).copy(), mode=DriveMode.TORQUE)  # holds the arm near s.q
+
+    def sim_step() -> None:  # one tick of the simulation, no patient: PyBullet, SEAs, friction, sensors
+        sim.write(cmd)
+
+    try:
+        sim_cost = _timeit(sim_step, n)
+    finally:
+        sim.close()
     return {
+        "simulation_step": sim_cost,
         "dynamics_M_C_g": _timeit(dynamics, n),
         "controller_tick": _timeit(controller, n),
         "safety_layer": _timeit(safety_apply, n),
@@ -354,6 +393,7 @@ def run_bench(
             "exoapp": {
                 "late_s": late,
                 "missed": loop["missed"],
+                "miss_episodes": miss_episodes(late_all, 1.0 / lc.rate_hz),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
                 "mode": mode,
@@ -422,7 +462,9 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
         "detector_p99_us_max_10000": t(c["detector_score"]["p99_us"], 10000.0),
         "fast_rtf_without_models_min_10": t(r["fast"]["realtime_factor_without_models"], 10.0, less=False),
         "report_10min_build_s_max_10": t(
-            (r.get("report") or {}).get("build_s") if (r.get("report") or {}).get("session_s", 0) >= 599 else None,
+            (r.get("report") or {}).get("build_s")
+            if (r.get("report") or {}).get("session_s", 0) >= 599
+            else None,
             10.0,
         ),
         "memory_flat": {
@@ -465,12 +507,15 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     what = r["mode"] + (f": predictor {models['predictor']}, detector {models['detector']}" if models else "")
     lines.append(f"control loop, {r['duration_s']:.0f} s realtime ({what})")
     head = ""
-    lines.append(f"{head:<40}    p50 us   p99 us  p99.9 us   max us  missed")
+    lines.append(f"{head:<40}    p50 us   p99 us  p99.9 us   max us  missed  stalls  apart s")
     for name, d in (("exoapp", lo), ("bare loop", bare)):
-        ls = d["late_s"]
+        ls, ep = d["late_s"], d.get("miss_episodes") or {}
+        apart = ep.get("median_spacing_s")
         lines.append(
             f"  {name:<38}{us(ls['p50'])} {us(ls['p99'])} {us(ls['p99_9'])} {us(ls['max'])} {d['missed']:7d}"
+            f" {ep.get('episodes', 0):7d} {'n/a' if apart is None else f'{apart:.2f}':>8}"
         )
+    lines.append("  (stalls: misses grouped into episodes; apart: median time between their starts)")
     lines.append("")
     lines.append("component                          p50 us   p99 us")
     for k, v in r["components"].items():

@@ -1,0 +1,97 @@
+"""`exoapp bench`: every figure the bench issue asks for is reported, and the miss grouping is right.
+
+The figures' values are machine facts, measured and reported, not asserted (DEVELOPERS.md): these
+tests check that each one is there, is a number where it must be, and lands in the history file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from typer.testing import CliRunner
+
+from exoapp.bench import miss_episodes
+from exoapp.cli import app
+
+COMPONENTS = (
+    "simulation_step",
+    "dynamics_M_C_g",
+    "controller_tick",
+    "safety_layer",
+    "controller_safety_dynamics",
+    "logging_per_tick",
+    "refinement_qp",
+    "predictor_32_samples",
+    "detector_score",
+)
+TARGETS = (
+    "late_p99_ratio_max_2",
+    "missed_beyond_bare_0",
+    "controller_safety_dynamics_p99_us_max_150",
+    "refinement_qp_p99_us_max_1000",
+    "predictor_p99_us_max_10000",
+    "detector_p99_us_max_10000",
+    "fast_rtf_without_models_min_10",
+    "memory_flat",
+)
+
+
+def _number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def test_miss_episodes_groups_a_stall_and_times_the_gaps() -> None:
+    late = np.zeros(5000)
+    late[[100, 101]] = 1.2e-3  # one stall: two late ticks
+    late[1150] = 0.9e-3
+    late[[2200, 2201, 2202]] = 2e-3
+    late[3000] = 0.4e-3  # late, but by less than half a period: not a miss
+    ep = miss_episodes(late, 1e-3)
+    assert ep == {"episodes": 3, "misses_per_episode_max": 3, "median_spacing_s": 1.05}
+    assert miss_episodes(np.zeros(10), 1e-3)["episodes"] == 0
+    assert miss_episodes(late[:500], 1e-3) == {
+        "episodes": 1,
+        "misses_per_episode_max": 2,
+        "median_spacing_s": None,
+    }
+
+
+def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
+    history = tmp_path / "history.jsonl"
+    res = CliRunner().invoke(
+        app,
+        ["bench", "--json", "--duration", "2", "--memory-duration", "3", "--history", str(history)],
+    )
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    # 1. the control loop and the bare loop, in the same run
+    for name in ("exoapp", "bare"):
+        lo = r["loop"][name]
+        assert all(_number(lo["late_s"][k]) for k in ("p50", "p99", "p99_9", "max")), lo
+        assert isinstance(lo["missed"], int) and lo["miss_episodes"]["episodes"] <= lo["missed"]
+    ex = r["loop"]["exoapp"]
+    assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
+    assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
+    assert _number(r["loop"]["late_p99_ratio"])
+    # 2. component costs
+    for k in COMPONENTS:
+        assert _number(r["components"][k]["p50_us"]) and _number(r["components"][k]["p99_us"]), k
+        assert r["components"][k]["p50_us"] <= r["components"][k]["p99_us"], k
+    # 3. simulation speed, with and without the models
+    assert _number(r["fast"]["realtime_factor_without_models"])
+    assert _number(r["fast"]["realtime_factor_with_models"])
+    # 4. CAN: the load per bus and the round trip per device
+    assert r["can"]["bus_load"] and all(_number(b["worst"]) for b in r["can"]["bus_load"].values())
+    assert {"joint1", "joint5"} <= set(r["can"]["round_trip_s"])
+    # 5. memory
+    assert _number(r["memory"]["peak_rss_MB"]) and r["memory"]["peak_rss_MB"] > 50
+    # the targets table names every target, with the measured value beside it
+    for k in TARGETS:
+        assert r["targets"][k]["met"] in (True, False), k
+    # a 3 s session is no 10-minute report: said so, not guessed
+    assert r["targets"]["report_10min_build_s_max_10"]["met"] is None
+    lines = history.read_text(encoding="utf-8").splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["targets"] == r["targets"]
