@@ -211,7 +211,8 @@ def doctor(
         if c.fix and c.status != OK:
             typer.echo(f"      {'':<28} fix: {c.fix}")
     bad = [c for c in checks if c.status == FAIL]
-    typer.echo(f"{len(checks)} checks: {len(bad)} failed, {sum(c.status != OK for c in checks) - len(bad)} warnings")
+    warned = sum(c.status != OK for c in checks) - len(bad)
+    typer.echo(f"{len(checks)} checks: {len(bad)} failed, {warned} warnings")
     if bad:
         raise typer.Exit(1)
 
@@ -321,16 +322,16 @@ def view(
     typer.echo(f"opened {rrd} in the Rerun viewer")
 
 
-from exoapp.commands.calibrate import calibrate_app  # noqa: E402
-from exoapp.commands.evaluate import eval_app  # noqa: E402
-from exoapp.commands.train import train_app  # noqa: E402
-from exoapp.commands.can import can_app  # noqa: E402
+import exoapp.commands.detector  # noqa: E402
+import exoapp.commands.passive  # noqa: E402
 
 # Model commands register themselves on train_app / eval_app when their module is imported.
 # (one import per model module below)
 import exoapp.commands.predictor  # noqa: E402, F401
-import exoapp.commands.detector  # noqa: E402, F401
-import exoapp.commands.passive  # noqa: E402
+from exoapp.commands.calibrate import calibrate_app  # noqa: E402
+from exoapp.commands.can import can_app  # noqa: E402
+from exoapp.commands.evaluate import eval_app  # noqa: E402
+from exoapp.commands.train import train_app  # noqa: E402
 
 app.add_typer(calibrate_app, name="calibrate")
 app.add_typer(eval_app, name="eval")

@@ -259,7 +259,10 @@ class SummaryAccumulator:
             "w_mean": _finite(self._w_sum / self._w_n) if self._w_n else None,
             "rom_limits_deg": None
             if self._limits is None
-            else {"min": _finite_list(np.degrees(self._limits[0])), "max": _finite_list(np.degrees(self._limits[1]))},
+            else {
+                "min": _finite_list(np.degrees(self._limits[0])),
+                "max": _finite_list(np.degrees(self._limits[1])),
+            },
             "rom_reached_deg": {
                 "min": _finite_list(np.degrees(self._q_lo)),
                 "max": _finite_list(np.degrees(self._q_hi)),
