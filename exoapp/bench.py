@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from exoapp.runtime.clock import WallClock
+from exoapp.runtime.clock import WallClock, thread_run_delay_s
 
 NOT_YET = "not implemented yet (issue {n})"
 
@@ -82,6 +82,7 @@ def bare_loop(
     n = round(duration_s * rate_hz)
     late = np.zeros(n)
     got_priority = {"ok": rt_priority == 0}
+    run_delay: dict[str, float | None] = {"s": None}
 
     def run() -> None:
         if rt_priority > 0:
@@ -90,11 +91,15 @@ def bare_loop(
                 got_priority["ok"] = True
             except (PermissionError, OSError):
                 pass
+        rd0 = thread_run_delay_s()
         t0 = clock.now()
         for k in range(n):
             d = t0 + k * dt
             clock.sleep_until(d)
             late[k] = clock.now() - d
+        rd1 = thread_run_delay_s()
+        if rd0 is not None and rd1 is not None:
+            run_delay["s"] = rd1 - rd0
 
     old = sys.getswitchinterval()
     sys.setswitchinterval(switch_interval_s)
@@ -114,6 +119,8 @@ def bare_loop(
         "late_s": _pct(late),
         "missed": int(np.sum(late > 0.5 * dt)),
         "miss_episodes": miss_episodes(late, dt),
+        "missed_late_s": float(late[late > 0.5 * dt].sum()),
+        "run_delay_s": run_delay["s"],
         "rt_priority": rt_priority if got_priority["ok"] else 0,
     }
 
@@ -394,6 +401,8 @@ def run_bench(
                 "late_s": late,
                 "missed": loop["missed"],
                 "miss_episodes": miss_episodes(late_all, 1.0 / lc.rate_hz),
+                "missed_late_s": float(late_all[late_all > 0.5 / lc.rate_hz].sum()),
+                "run_delay_s": summary.get("control_run_delay_s"),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
                 "mode": mode,
@@ -516,6 +525,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f" {ep.get('episodes', 0):7d} {'n/a' if apart is None else f'{apart:.2f}':>8}"
         )
     lines.append("  (stalls: misses grouped into episodes; apart: median time between their starts)")
+    for name, d in (("exoapp", lo), ("bare loop", bare)):
+        if d.get("run_delay_s") is not None:
+            lines.append(
+                f"  {name}: waited {d['run_delay_s'] * 1e3:.1f} ms in all for a CPU; its missed ticks were "
+                f"{d.get('missed_late_s', 0.0) * 1e3:.1f} ms late in all"
+            )
     lines.append("")
     lines.append("component                          p50 us   p99 us")
     for k, v in r["components"].items():

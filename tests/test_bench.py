@@ -72,6 +72,8 @@ def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
         lo = r["loop"][name]
         assert all(_number(lo["late_s"][k]) for k in ("p50", "p99", "p99_9", "max")), lo
         assert isinstance(lo["missed"], int) and lo["miss_episodes"]["episodes"] <= lo["missed"]
+        assert lo["missed_late_s"] >= 0.5e-3 * lo["missed"]
+        assert lo["run_delay_s"] is None or lo["run_delay_s"] >= 0.0
     ex = r["loop"]["exoapp"]
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}

@@ -42,6 +42,20 @@ class WallClock:
             pass
 
 
+def thread_run_delay_s() -> float | None:
+    """Time the calling thread has spent runnable but waiting for a CPU (Linux schedstat), or None.
+
+    Read at the start and the end of a loop, the difference says how much of its lateness was the
+    CPU being taken: what is left was the thread blocked (a timer or a lock), or the machine
+    itself stalled, which the guest kernel cannot see (docs/runtime.md).
+    """
+    try:
+        with open("/proc/thread-self/schedstat", encoding="ascii") as f:
+            return int(f.read().split()[1]) * 1e-9
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class SimClock:
     """Simulated time; also the fake clock of the timing tests (``advance`` injects delays)."""
 

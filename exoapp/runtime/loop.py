@@ -28,7 +28,7 @@ from typing import Any
 from exoapp.backends.base import Backend, DriveMode
 from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Controller, Mode, Reference, Worker
-from exoapp.runtime.clock import Clock
+from exoapp.runtime.clock import Clock, thread_run_delay_s
 from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import SLICES, TickRecord
 
@@ -45,6 +45,7 @@ class LoopStats:
     ticks: int = 0
     missed: int = 0  # ticks late by more than half a period
     late_max_s: float = 0.0
+    run_delay_s: float | None = None  # runnable but off-CPU over the run (realtime; Linux only)
     stopped_by: str = ""
     worker_errors: dict[str, str] = field(default_factory=dict)
 
@@ -161,6 +162,7 @@ class ControlLoop:
         if clock.realtime and self.rt_priority > 0:
             self._set_priority(self.rt_priority)
         n_total = round(duration_s / dt)
+        run_delay0 = thread_run_delay_s() if clock.realtime else None
         n_stop = max(0, n_total - round(self.stop_time_s / dt))
         realtime = clock.realtime
         if realtime:
@@ -256,6 +258,8 @@ class ControlLoop:
                     break
         finally:
             self.stop_event.set()
+            if run_delay0 is not None and (run_delay1 := thread_run_delay_s()) is not None:
+                self.stats.run_delay_s = run_delay1 - run_delay0
             self.stats.ticks = k
             self.stats.stopped_by = self.safety.stop_reason
             try:

@@ -298,6 +298,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 "worker_errors": stats.worker_errors,
                 "mode_summary": mode_summary,
                 "wall_s": wall_s,
+                "control_run_delay_s": stats.run_delay_s,
                 "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
             }
             status = "complete" if not errors else "aborted"
