@@ -86,6 +86,25 @@ def test_reduced_model_is_the_full_model_with_joint0_locked() -> None:
         )
 
 
+def test_mass_matrix_is_symmetric_whichever_triangle_crba_fills(monkeypatch: pytest.MonkeyPatch) -> None:
+    """mass_matrix skips the symmetrization where pinocchio's crba returns the full matrix; a
+    crba that fills the upper triangle only (the C++ function's contract) is detected at
+    construction and gives the same M."""
+    full_dyn = Dynamics.for_segments(0.30, 0.26)
+    rng = np.random.default_rng(5)
+    poses = rng.uniform(-1.0, 1.0, (10, 5))
+    Ms = [full_dyn.mass_matrix(q).copy() for q in poses]
+    for M in Ms:
+        np.testing.assert_array_equal(M, M.T)
+        assert np.all(np.linalg.eigvalsh(M) > 0)
+    real_crba = pin.crba
+    monkeypatch.setattr(pin, "crba", lambda model, data, q: np.triu(real_crba(model, data, q)))
+    upper_dyn = Dynamics.for_segments(0.30, 0.26)
+    assert upper_dyn._crba_full is False
+    for q, M in zip(poses, Ms, strict=True):
+        np.testing.assert_allclose(upper_dyn.mass_matrix(q), M, atol=1e-14)
+
+
 def test_mass_and_inertias_are_physical() -> None:
     for upper, forearm in PATIENTS:
         bs = bodies(upper, forearm)

@@ -48,17 +48,24 @@ class Dynamics:
         self._zero = np.zeros(self.nv)
         self._M = np.zeros((self.nv, self.nv))
         self._lower = np.tril_indices(self.nv, -1)
+        # The C++ crba fills the upper triangle only; pinocchio's Python binding (3.x, 4.x) returns
+        # the matrix symmetrized already. Ask once, on a pose with every coupling non-zero, and
+        # skip the 3 µs of fancy indexing per tick where it does.
+        q_probe = np.linspace(0.3, 1.1, self.nv)
+        M_probe = pin.crba(self.model, self.data, q_probe)
+        self._crba_full = bool(np.array_equal(M_probe, M_probe.T) and np.any(M_probe[self._lower]))
 
     @classmethod
     def for_segments(cls, upper_arm_m: float, forearm_m: float, joint0_rad: float = 0.0) -> Dynamics:
         return cls(generate_urdf(upper_arm_m, forearm_m), joint0_rad)
 
     def mass_matrix(self, q: Vec) -> Vec:
-        """M(q), symmetric (crba fills the upper triangle only)."""
+        """M(q), symmetric (filled from the upper triangle where crba leaves the lower one)."""
         M = pin.crba(self.model, self.data, q)
         out = self._M
         out[:] = M
-        out[self._lower] = M.T[self._lower]
+        if not self._crba_full:
+            out[self._lower] = M.T[self._lower]
         return out
 
     def coriolis_matrix(self, q: Vec, qd: Vec) -> Vec:
