@@ -377,6 +377,7 @@ def run_bench(
             "python": platform.python_version(),
         },
         "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "commit": _commit(),
         "duration_s": duration_s,
         "mode": mode,
     }
@@ -439,6 +440,28 @@ def run_bench(
         out["report"] = time_report(next((root / "mem").iterdir()))
     out["targets"] = targets(out)
     return out
+
+
+def _commit() -> str | None:
+    """The checkout's commit (with ``+dirty`` for uncommitted changes), so that the history file
+    says which code each run measured; None outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            ["git", "-C", str(root), *args], check=False, capture_output=True, text=True, timeout=10
+        )
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        if head.returncode != 0:
+            return None
+        dirty = git("status", "--porcelain", "--untracked-files=no").stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
 def _cpu_model() -> str:
@@ -506,7 +529,8 @@ def append_history(result: dict[str, Any], path: Path) -> dict[str, Any] | None:
 
 def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     """A readable report; with a previous run on this machine, the change beside each target."""
-    lines = [f"exoapp bench  {r['date']}  {r['machine']['cpu']} ({r['machine']['cores']} cores)", ""]
+    at = f"  commit {r['commit']}" if r.get("commit") else ""
+    lines = [f"exoapp bench  {r['date']}{at}  {r['machine']['cpu']} ({r['machine']['cores']} cores)", ""]
     lo, bare = r["loop"]["exoapp"], r["loop"]["bare"]
 
     def us(x: float | None) -> str:

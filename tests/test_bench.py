@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,8 @@ def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
     )
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
+    # which code was measured (the repo is a git checkout in CI and here)
+    assert re.fullmatch(r"[0-9a-f]{7,40}(\+dirty)?", r["commit"]), r["commit"]
     # 1. the control loop and the bare loop, in the same run
     for name in ("exoapp", "bare"):
         lo = r["loop"][name]
