@@ -556,12 +556,13 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
                 f"{d.get('missed_late_s', 0.0) * 1e3:.1f} ms late in all"
             )
     lines.append("")
-    lines.append("component                          p50 us   p99 us")
+    lines.append("component                          p50 us   p99 us  (p99 of the thread's CPU time)")
     for k, v in r["components"].items():
         if v.get("p50_us") is None:
             lines.append(f"  {k:<32} {v.get('note', 'n/a')}")
         else:
-            lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}")
+            cpu = f"  ({v['cpu_p99_us']:.1f})" if v.get("cpu_p99_us") is not None else ""
+            lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}{cpu}")
     lines.append("")
     f = r["fast"]
     lines.append(f"--fast real-time factor (hold, no models): {f['realtime_factor_without_models']:.1f}x")

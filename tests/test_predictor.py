@@ -264,6 +264,8 @@ def test_bench_predict_reports_latency() -> None:
     r = bench_predict(n=30)
     assert r["samples"] >= 32 and r["threads"] == 1 and r["ddim_steps"] >= 1
     assert 0 < r["p50_us"] <= r["p99_us"]
+    # one thread's CPU time cannot exceed the wall time by more than clock granularity
+    assert 0 < r["cpu_p99_us"] <= 1.05 * r["p99_us"] + 50.0
     missing = bench_predict(n=5, path=ROOT / "weights" / "absent.safetensors")
     assert missing["p99_us"] is None and "absent.safetensors" in missing["note"]
 

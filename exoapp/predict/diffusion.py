@@ -377,17 +377,22 @@ def latency(pred: IntentionPredictor, n: int) -> dict[str, float]:
         base = np.radians([-10.0, 30.0, 0.0, 45.0, 0.0])
         pasts = base + np.cumsum(rng.normal(0, 0.003, (n + 20, pred.n_past, N_JOINTS)), axis=1)
         dt = np.empty(n)
+        cpu = np.empty(n)
         for i in range(20):
             pred.predict(pasts[i])
         for i in range(n):
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             pred.predict(pasts[20 + i])
             dt[i] = (time.perf_counter_ns() - t0) / 1e3
+            cpu[i] = (time.thread_time_ns() - c0) / 1e3
     finally:
         torch.set_num_threads(threads)
     return {
         "p50_us": round(float(np.percentile(dt, 50)), 1),
         "p99_us": round(float(np.percentile(dt, 99)), 1),
+        # The thread's own CPU time: where the wall-clock p99 is far above it, the tail was the
+        # machine taking the CPU away (or stalling), not the model's arithmetic.
+        "cpu_p99_us": round(float(np.percentile(cpu, 99)), 1),
     }
 
 
