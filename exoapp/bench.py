@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from exoapp.runtime.clock import WallClock, thread_run_delay_s
+from exoapp.runtime.clock import MissTrace, WallClock, thread_run_delay_s
 
 NOT_YET = "not implemented yet (issue {n})"
 
@@ -74,15 +74,19 @@ def bare_loop(
     spin_s: float = 200e-6,
     switch_interval_s: float = 2e-4,
     rt_priority: int = 0,
+    trace_cpu_wait: bool = False,
 ) -> dict[str, Any]:
     """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else, at the
-    same SCHED_FIFO priority as the control thread."""
+    same SCHED_FIFO priority as the control thread (with ``trace_cpu_wait``, the same per-miss
+    trace as the control loop's ``loop.trace_cpu_wait``)."""
     clock = WallClock(spin_s)
     dt = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
     late = np.zeros(n)
     got_priority = {"ok": rt_priority == 0}
     run_delay: dict[str, float | None] = {"s": None}
+    miss_trace: dict[str, Any] = {"v": None}
+    half = 0.5 * dt
 
     def run() -> None:
         if rt_priority > 0:
@@ -91,13 +95,20 @@ def bare_loop(
                 got_priority["ok"] = True
             except (PermissionError, OSError):
                 pass
+        trace = MissTrace() if trace_cpu_wait else None
         rd0 = thread_run_delay_s()
         t0 = clock.now()
         for k in range(n):
             d = t0 + k * dt
+            if trace is not None:
+                trace.mark()
             clock.sleep_until(d)
-            late[k] = clock.now() - d
+            late[k] = lk = clock.now() - d
+            if trace is not None and lk > half:
+                trace.miss(k, lk)
         rd1 = thread_run_delay_s()
+        if trace is not None:
+            miss_trace["v"] = trace.close()
         if rd0 is not None and rd1 is not None:
             run_delay["s"] = rd1 - rd0
 
@@ -121,6 +132,7 @@ def bare_loop(
         "miss_episodes": miss_episodes(late, dt),
         "missed_late_s": float(late[late > 0.5 * dt].sum()),
         "run_delay_s": run_delay["s"],
+        "miss_trace": miss_trace["v"],
         "rt_priority": rt_priority if got_priority["ok"] else 0,
     }
 
@@ -366,9 +378,12 @@ def run_bench(
     memory_s: float = 600.0,
     mode: str = "mirror",
     progress: Callable[[str], None] | None = None,
+    trace_cpu_wait: bool = False,
 ) -> dict[str, Any]:
     say = progress or (lambda msg: None)
     work = workload(mode)
+    if trace_cpu_wait:  # both loops trace their misses (a schedstat read per tick in each)
+        work["overrides"] = {**work["overrides"], "loop": {"trace_cpu_wait": True}}
     out: dict[str, Any] = {
         "machine": {
             "hostname": platform.node(),
@@ -380,6 +395,7 @@ def run_bench(
         "commit": _commit(),
         "duration_s": duration_s,
         "mode": mode,
+        "trace_cpu_wait": trace_cpu_wait,
     }
     with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
         root = Path(d)
@@ -387,7 +403,9 @@ def run_bench(
         from exoapp.config import AppConfig
 
         lc = AppConfig().loop
-        bare = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority)
+        bare = bare_loop(
+            duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait
+        )
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
         summary, _ = session_run(mode, duration_s, True, root / "rt", work=work)
         session_dir = next((root / "rt").iterdir())
@@ -404,6 +422,7 @@ def run_bench(
                 "miss_episodes": miss_episodes(late_all, 1.0 / lc.rate_hz),
                 "missed_late_s": float(late_all[late_all > 0.5 / lc.rate_hz].sum()),
                 "run_delay_s": summary.get("control_run_delay_s"),
+                "miss_trace": summary.get("miss_trace"),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
                 "mode": mode,
@@ -554,6 +573,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             lines.append(
                 f"  {name}: waited {d['run_delay_s'] * 1e3:.1f} ms in all for a CPU; its missed ticks were "
                 f"{d.get('missed_late_s', 0.0) * 1e3:.1f} ms late in all"
+            )
+        tr = d.get("miss_trace")
+        if tr:
+            lines.append(
+                f"  {name}: {tr['cpu_bound']} of {tr['misses']} misses waited at least half their "
+                "lateness for a CPU (the rest: blocked or the machine stalled)"
             )
     lines.append("")
     lines.append("component                          p50 us   p99 us  (p99 of the thread's CPU time)")

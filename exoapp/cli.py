@@ -184,14 +184,22 @@ def bench(
     history: Annotated[Path, typer.Option(help="history file (JSON lines)")] = Path(
         "sessions/bench-history.jsonl"
     ),
+    trace_cpu_wait: Annotated[
+        bool,
+        typer.Option(
+            "--trace-cpu-wait",
+            help="for each missed deadline of both loops, record how long the thread waited for a CPU "
+            "(a schedstat read per tick: a diagnostic run, not the reference one)",
+        ),
+    ] = False,
 ) -> None:
-    """Measure real-time performance against the bare machine (docs/performance.md)."""
+    """Measure real-time performance against the bare machine (docs/runtime.md)."""
     from exoapp.bench import append_history, run_bench, table
 
     def say(msg: str) -> None:
         typer.echo(f"bench: {msg}", err=True)
 
-    result = run_bench(duration, memory_duration, mode, progress=say)
+    result = run_bench(duration, memory_duration, mode, progress=say, trace_cpu_wait=trace_cpu_wait)
     prev = append_history(result, history)
     typer.echo(json.dumps(result, indent=2) if as_json else table(result, prev), nl=not as_json)
 

@@ -61,6 +61,12 @@ class LoopConfig:
     switch_interval_s: float = param(
         2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)", lo=1e-5, hi=5e-3
     )
+    trace_cpu_wait: bool = param(
+        False,
+        "-",
+        "record, for each missed deadline of a --realtime run, how long the control thread waited "
+        "for a CPU (summary.json miss_trace; costs a schedstat read per tick)",
+    )
     overrun_burst: int = param(
         20, "-", "missed deadlines in a row (late by over half a period) that stop the robot", lo=2, hi=1000
     )

@@ -101,3 +101,14 @@ def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
     assert r["targets"]["report_10min_build_s_max_10"]["met"] is None
     lines = history.read_text(encoding="utf-8").splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["targets"] == r["targets"]
+
+
+def test_bare_loop_traces_its_misses_when_asked() -> None:
+    from exoapp.bench import bare_loop
+
+    plain = bare_loop(0.3)
+    assert plain["miss_trace"] is None and plain["ticks"] == 300
+    traced = bare_loop(0.3, trace_cpu_wait=True)
+    tr = traced["miss_trace"]
+    assert tr is not None and tr["misses"] == traced["missed"] and 0 <= tr["cpu_bound"] <= tr["misses"]
+    assert len(tr["first"]) == min(tr["misses"], 200)

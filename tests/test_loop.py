@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from exoapp.backends.base import Command, Sensors
 from exoapp.config import AppConfig
@@ -147,3 +148,41 @@ def test_ring_buffer_wraps_and_counts_drops() -> None:
         r.push(np.array([i, i]))
     assert r.dropped == 2
     assert r.drain()[:, 0].tolist() == [3, 4, 5, 6]
+
+
+def test_miss_trace_records_each_missed_tick_and_its_cpu_wait() -> None:
+    """loop.trace_cpu_wait: every miss is traced with the CPU wait of its sleep. The fake clock
+    sleeps no real time, so the waits are near zero: none counts as CPU-bound."""
+
+    class RealtimeSimClock(SimClock):
+        realtime = True  # the trace, like the run-delay figure, is for realtime runs only
+
+    loop, be, _ring, _ = _loop({100: 3.4e-3, 700: 1.7e-3})
+    loop.clock = be.clock = RealtimeSimClock()
+    loop.trace_cpu_wait = True
+    stats = loop.run(2.0)
+    tr = stats.miss_trace
+    assert tr is not None and stats.run_delay_s is not None and stats.run_delay_s >= 0.0
+    assert tr["misses"] == stats.missed == 3 and tr["cpu_bound"] == 0
+    assert [m["tick"] for m in tr["first"]] == [101, 102, 701]
+    np.testing.assert_allclose([m["late_s"] for m in tr["first"]], [2.4e-3, 1.4e-3, 0.7e-3], atol=1e-9)
+    assert all(0.0 <= m["cpu_wait_s"] < 1e-3 for m in tr["first"])
+
+
+def test_miss_trace_counts_a_miss_as_cpu_bound_by_its_wait() -> None:
+    from exoapp.runtime.clock import MissTrace
+
+    tr = MissTrace(keep=1)
+    assert tr.available  # Linux: /proc/thread-self/schedstat
+    reads = iter([0, 900_000, 0, 100_000])  # ns: a 0.9 ms wait, then a 0.1 ms one
+    tr._read_ns = lambda: next(reads)  # type: ignore[method-assign]
+    tr.mark()
+    tr.miss(5, 1.2e-3)  # waited 0.9 of 1.2 ms late: the CPU was taken
+    tr.mark()
+    tr.miss(9, 1.2e-3)  # waited 0.1 ms: blocked or a machine stall
+    out = tr.close()
+    assert out == {
+        "misses": 2,
+        "cpu_bound": 1,
+        "first": [{"tick": 5, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(9e-4)}],
+    }

@@ -11,6 +11,8 @@ Schedules are absolute (``deadline = t0 + k·dt``): a late tick never shifts the
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 from typing import Protocol
 
@@ -54,6 +56,62 @@ def thread_run_delay_s() -> float | None:
             return int(f.read().split()[1]) * 1e-9
     except (OSError, ValueError, IndexError):
         return None
+
+
+class MissTrace:
+    """For each missed deadline: how long the thread waited for a CPU while it waited for that
+    deadline (schedstat, read before each sleep and again after a late wake-up).
+
+    A miss with little CPU wait was the thread blocked past its deadline (the timer, a lock) or
+    the whole machine stalled, which the guest kernel cannot see; one with a CPU wait near its
+    lateness was the CPU taken by another thread. Opt-in (``loop.trace_cpu_wait``): the read
+    before each sleep costs a microsecond or two a tick. Create and use it in the traced thread.
+    """
+
+    def __init__(self, keep: int = 200) -> None:
+        self.keep = keep
+        self.misses = 0
+        self.cpu_bound = 0  # misses where the CPU wait was at least half the lateness
+        self.first: list[tuple[int, float, float]] = []  # (tick, late s, CPU wait s)
+        self._fd = -1
+        self._before = 0
+        with contextlib.suppress(OSError):
+            self._fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+
+    @property
+    def available(self) -> bool:
+        return self._fd >= 0
+
+    def _read_ns(self) -> int:
+        return int(os.pread(self._fd, 64, 0).split()[1])
+
+    def mark(self) -> None:
+        """Call just before sleeping until the deadline."""
+        if self._fd >= 0:
+            self._before = self._read_ns()
+
+    def miss(self, tick: int, late_s: float) -> None:
+        """Call after a wake-up late by more than half a period."""
+        if self._fd < 0:
+            return
+        wait = (self._read_ns() - self._before) * 1e-9
+        self.misses += 1
+        if wait >= 0.5 * late_s:
+            self.cpu_bound += 1
+        if len(self.first) < self.keep:
+            self.first.append((tick, late_s, wait))
+
+    def close(self) -> dict[str, object] | None:
+        """The summary (None where schedstat is not available); closes the file."""
+        if self._fd < 0:
+            return None
+        os.close(self._fd)
+        self._fd = -1
+        return {
+            "misses": self.misses,
+            "cpu_bound": self.cpu_bound,
+            "first": [{"tick": k, "late_s": late, "cpu_wait_s": w} for k, late, w in self.first],
+        }
 
 
 class SimClock:

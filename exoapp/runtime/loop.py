@@ -28,7 +28,7 @@ from typing import Any
 from exoapp.backends.base import Backend, DriveMode
 from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Controller, Mode, Reference, Worker
-from exoapp.runtime.clock import Clock, thread_run_delay_s
+from exoapp.runtime.clock import Clock, MissTrace, thread_run_delay_s
 from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import SLICES, TickRecord
 
@@ -46,6 +46,7 @@ class LoopStats:
     missed: int = 0  # ticks late by more than half a period
     late_max_s: float = 0.0
     run_delay_s: float | None = None  # runnable but off-CPU over the run (realtime; Linux only)
+    miss_trace: dict[str, Any] | None = None  # per-miss CPU waits (loop.trace_cpu_wait)
     stopped_by: str = ""
     worker_errors: dict[str, str] = field(default_factory=dict)
 
@@ -102,6 +103,7 @@ class ControlLoop:
         self._estop_sent = False
         self.rt_priority = 0  # SCHED_FIFO priority of the control thread in realtime (0: normal)
         self.overrun_burst = 20  # missed deadlines in a row that stop the robot (loop.overrun_burst)
+        self.trace_cpu_wait = False  # loop.trace_cpu_wait: a MissTrace in realtime runs
         self._threads: list[threading.Thread] = []
         # The live anomaly detector (exoapp.detect.live.LiveDetector), set by run_session when
         # cfg.detector.enabled; its push() runs in the tick, its scoring in a worker (issue 7).
@@ -163,6 +165,7 @@ class ControlLoop:
             self._set_priority(self.rt_priority)
         n_total = round(duration_s / dt)
         run_delay0 = thread_run_delay_s() if clock.realtime else None
+        trace = MissTrace() if clock.realtime and self.trace_cpu_wait else None
         n_stop = max(0, n_total - round(self.stop_time_s / dt))
         realtime = clock.realtime
         if realtime:
@@ -181,6 +184,8 @@ class ControlLoop:
         try:
             while k < n_total:
                 deadline = t0 + k * dt
+                if trace is not None:
+                    trace.mark()
                 clock.sleep_until(deadline)
                 wake = clock.now()
                 w0 = perf()
@@ -233,6 +238,8 @@ class ControlLoop:
                 row[_I_STATE] = int(safety.state)
                 row[_I_FLAGS] = safety.flag_bits
                 if overrun:
+                    if trace is not None:
+                        trace.miss(k, late)
                     stats.missed += 1
                     burst += 1
                     if burst == 1 and stats.missed <= 20:  # every miss counts; the first 20 are events
@@ -260,6 +267,8 @@ class ControlLoop:
             self.stop_event.set()
             if run_delay0 is not None and (run_delay1 := thread_run_delay_s()) is not None:
                 self.stats.run_delay_s = run_delay1 - run_delay0
+            if trace is not None:
+                self.stats.miss_trace = trace.close()
             self.stats.ticks = k
             self.stats.stopped_by = self.safety.stop_reason
             try:

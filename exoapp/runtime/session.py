@@ -219,6 +219,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             holder["loop"] = loop
             loop.rt_priority = cfg.loop.rt_priority
             loop.overrun_burst = cfg.loop.overrun_burst
+            loop.trace_cpu_wait = cfg.loop.trace_cpu_wait
             if live_detector is not None:  # detector: push() in the tick, scoring as a worker
                 if opts.realtime:  # score in a worker process: torch in a thread holds the GIL
                     from exoapp.detect.process import ProcessLiveDetector
@@ -299,6 +300,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 "mode_summary": mode_summary,
                 "wall_s": wall_s,
                 "control_run_delay_s": stats.run_delay_s,
+                "miss_trace": stats.miss_trace,
                 "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
             }
             status = "complete" if not errors else "aborted"
