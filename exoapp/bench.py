@@ -51,9 +51,9 @@ def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[s
     median time between episode starts.
 
     Why: one stall of a millisecond or two makes the tick it hits and the next one or two late
-    (the schedule is absolute), so the miss count alone does not say how often the machine stalled.
-    On this project's VM the bare loop's own stalls recur about 1.05 s apart; the same spacing in
-    exoapp's loop is the machine's signature, not exoapp's (docs/runtime.md).
+    (the schedule is absolute), so the miss count alone does not say how often the loop stalled;
+    set beside the bare loop's, the spacing shows whether exoapp's stalls have a rhythm of their
+    own (docs/runtime.md, "Missed deadlines").
     """
     idx = np.flatnonzero(np.asarray(late_s) > 0.5 * dt_s)
     if idx.size == 0:
