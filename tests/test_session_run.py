@@ -237,3 +237,28 @@ def test_second_ctrl_c_is_an_emergency_stop(tmp_path: Path) -> None:
     u = np.stack([table[f"u_{i}"].to_numpy() for i in range(1, 6)], 1)
     assert np.abs(u[state == 4]).max() == 0.0
     assert readers.read_summary(session)["status"] == "complete"
+
+
+@pytest.mark.parametrize("traced", [False, True])
+def test_realtime_summary_says_how_long_the_control_thread_waited_for_a_cpu(
+    tmp_path: Path, traced: bool
+) -> None:
+    """summary.json: control_run_delay_s in every realtime run; miss_trace with loop.trace_cpu_wait,
+    one entry per missed deadline the summary counts."""
+    args = ["run", "--mode", "hold", "--duration", "1.5", "--realtime", "--quiet"]
+    args += ["--sessions", str(tmp_path)]
+    if traced:
+        cfg = tmp_path / "trace.toml"
+        cfg.write_text("[loop]\ntrace_cpu_wait = true\n")
+        args += ["--config", str(cfg)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    (session,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    summary = json.loads((session / "summary.json").read_text())
+    assert summary["control_run_delay_s"] is not None and 0.0 <= summary["control_run_delay_s"] < 1.5
+    if not traced:
+        assert summary["miss_trace"] is None
+        return
+    tr = summary["miss_trace"]
+    assert tr["misses"] == summary["loop"]["missed"] == len(tr["first"])
+    assert all(m["late_s"] > 0.5e-3 and m["cpu_wait_s"] >= 0.0 for m in tr["first"])
