@@ -137,6 +137,50 @@ def bare_loop(
     }
 
 
+def bare_loop_under_load(
+    duration_s: float, root: Path, work: dict[str, Any], loop_args: tuple[Any, ...], startup_s: float = 120.0
+) -> dict[str, Any]:
+    """The bare loop again, while a ``--fast`` session of the same workload runs in another process
+    (its control thread, the predictor and the detector inline: about one core busy, plus its
+    recorder). Not a target: it shows what this machine gives its idle-spinning loop while the
+    models load it, to set beside exoapp's own loop (docs/runtime.md, "Missed deadlines")."""
+    import signal
+    import subprocess
+
+    root.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "exoapp.cli", "run", "--mode", work["mode"], "--fast", "--quiet"]
+    cmd += ["--duration", "3600", "--sessions", str(root)]
+    if work.get("scenario"):
+        cmd += ["--scenario", str(work["scenario"])]
+    for k, v in work.get("mode_options", {}).items():
+        cmd += ["--option", f"{k}={v}"]
+    if work.get("overrides"):
+        import tomli_w
+
+        cfg = root / "load.toml"
+        cfg.write_text(tomli_w.dumps(work["overrides"]), encoding="utf-8")
+        cmd += ["--config", str(cfg)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        t0 = time.monotonic()  # wait until the load's control loop runs (its first Parquet part)
+        while not any(root.glob("*/signals.parquet/part-*.parquet")):
+            if proc.poll() is not None or time.monotonic() - t0 > startup_s:
+                err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
+                return {"note": f"the load session did not start: {err[-300:] or proc.returncode}"}
+            time.sleep(0.2)
+        out = bare_loop(duration_s, *loop_args)
+        out["load"] = " ".join(cmd[2:])
+        return out
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)  # a safe stop; its files are thrown away with root
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
 def _timeit(fn: Callable[[], object], n: int) -> dict[str, float]:
     for _ in range(min(200, n)):
         fn()
@@ -435,6 +479,13 @@ def run_bench(
             "late_p99_ratio": (late["p99"] / bare["late_s"]["p99"]) if bare["late_s"]["p99"] > 0 else None,
             "missed_beyond_bare": loop["missed"] - bare["missed"],
         }
+        say(f"bare loop beside a --fast {mode} session (the same load), {duration_s:.0f} s")
+        out["loop"]["bare_under_load"] = bare_loop_under_load(
+            duration_s,
+            root / "load",
+            work,
+            (lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait),
+        )
         say("component costs")
         out["components"] = component_costs()
         say("--fast real-time factor")
@@ -560,7 +611,11 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     lines.append(f"control loop, {r['duration_s']:.0f} s realtime ({what})")
     head = ""
     lines.append(f"{head:<40}    p50 us   p99 us  p99.9 us   max us  missed  stalls  apart s")
-    for name, d in (("exoapp", lo), ("bare loop", bare)):
+    loaded = r["loop"].get("bare_under_load") or {}
+    rows = [("exoapp", lo), ("bare loop", bare)]
+    if "late_s" in loaded:
+        rows.append(("bare loop beside the models", loaded))
+    for name, d in rows:
         ls, ep = d["late_s"], d.get("miss_episodes") or {}
         apart = ep.get("median_spacing_s")
         lines.append(
@@ -568,7 +623,9 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f" {ep.get('episodes', 0):7d} {'n/a' if apart is None else f'{apart:.2f}':>8}"
         )
     lines.append("  (stalls: misses grouped into episodes; apart: median time between their starts)")
-    for name, d in (("exoapp", lo), ("bare loop", bare)):
+    if loaded.get("note"):
+        lines.append(f"  bare loop beside the models: {loaded['note']}")
+    for name, d in rows:
         if d.get("run_delay_s") is not None:
             lines.append(
                 f"  {name}: waited {d['run_delay_s'] * 1e3:.1f} ms in all for a CPU; its missed ticks were "

@@ -78,6 +78,9 @@ def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
         assert isinstance(lo["missed"], int) and lo["miss_episodes"]["episodes"] <= lo["missed"]
         assert lo["missed_late_s"] >= 0.5e-3 * lo["missed"]
         assert lo["run_delay_s"] is None or lo["run_delay_s"] >= 0.0
+    loaded = r["loop"]["bare_under_load"]  # beside a --fast session of the same workload
+    assert "note" not in loaded, loaded.get("note")
+    assert loaded["ticks"] == 2000 and _number(loaded["late_s"]["p99"]) and "--fast" in loaded["load"]
     ex = r["loop"]["exoapp"]
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
