@@ -480,11 +480,15 @@ def run_bench(
             "missed_beyond_bare": loop["missed"] - bare["missed"],
         }
         say(f"bare loop beside a --fast {mode} session (the same load), {duration_s:.0f} s")
-        out["loop"]["bare_under_load"] = bare_loop_under_load(
+        loaded = out["loop"]["bare_under_load"] = bare_loop_under_load(
             duration_s,
             root / "load",
             work,
             (lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait),
+        )
+        # Information beside the target (which stays against the idle bare loop above).
+        out["loop"]["missed_beyond_bare_under_load"] = (
+            loop["missed"] - loaded["missed"] if "missed" in loaded else None
         )
         say("component costs")
         out["components"] = component_costs()
@@ -625,6 +629,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     lines.append("  (stalls: misses grouped into episodes; apart: median time between their starts)")
     if loaded.get("note"):
         lines.append(f"  bare loop beside the models: {loaded['note']}")
+    beyond = r["loop"].get("missed_beyond_bare_under_load")
+    if beyond is not None:
+        lines.append(
+            f"  missed beyond the idle bare loop's: {r['loop']['missed_beyond_bare']} (the target); "
+            f"beyond the bare loop's beside the models: {beyond}"
+        )
     for name, d in rows:
         if d.get("run_delay_s") is not None:
             lines.append(

@@ -81,6 +81,10 @@ def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
     loaded = r["loop"]["bare_under_load"]  # beside a --fast session of the same workload
     assert "note" not in loaded, loaded.get("note")
     assert loaded["ticks"] == 2000 and _number(loaded["late_s"]["p99"]) and "--fast" in loaded["load"]
+    assert r["loop"]["missed_beyond_bare_under_load"] == r["loop"]["exoapp"]["missed"] - loaded["missed"]
+    # the target itself stays against the idle bare loop
+    missed, idle = r["loop"]["exoapp"]["missed"], r["loop"]["bare"]["missed"]
+    assert r["targets"]["missed_beyond_bare_0"]["value"] == missed - idle
     ex = r["loop"]["exoapp"]
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
