@@ -68,6 +68,15 @@ def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[s
     }
 
 
+def _miss_figures(late_s: np.ndarray, dt_s: float) -> dict[str, Any]:
+    """The stalls of :func:`miss_episodes` and the lateness summed over the missed ticks."""
+    late_s = np.asarray(late_s)
+    return {
+        "miss_episodes": miss_episodes(late_s, dt_s),
+        "missed_late_s": float(late_s[late_s > 0.5 * dt_s].sum()),
+    }
+
+
 def bare_loop(
     duration_s: float,
     rate_hz: float = 1000.0,
@@ -83,16 +92,15 @@ def bare_loop(
     dt = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
     late = np.zeros(n)
-    got_priority = {"ok": rt_priority == 0}
-    run_delay: dict[str, float | None] = {"s": None}
-    miss_trace: dict[str, Any] = {"v": None}
+    # What the loop's thread found out, for the return value below.
+    got: dict[str, Any] = {"priority": rt_priority == 0, "run_delay_s": None, "miss_trace": None}
     half = 0.5 * dt
 
     def run() -> None:
         if rt_priority > 0:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-                got_priority["ok"] = True
+                got["priority"] = True
             except (PermissionError, OSError):
                 pass
         trace = MissTrace() if trace_cpu_wait else None
@@ -108,9 +116,9 @@ def bare_loop(
                 trace.miss(k, lk)
         rd1 = thread_run_delay_s()
         if trace is not None:
-            miss_trace["v"] = trace.close()
+            got["miss_trace"] = trace.close()
         if rd0 is not None and rd1 is not None:
-            run_delay["s"] = rd1 - rd0
+            got["run_delay_s"] = rd1 - rd0
 
     old = sys.getswitchinterval()
     sys.setswitchinterval(switch_interval_s)
@@ -128,12 +136,11 @@ def bare_loop(
     return {
         "ticks": n,
         "late_s": _pct(late),
-        "missed": int(np.sum(late > 0.5 * dt)),
-        "miss_episodes": miss_episodes(late, dt),
-        "missed_late_s": float(late[late > 0.5 * dt].sum()),
-        "run_delay_s": run_delay["s"],
-        "miss_trace": miss_trace["v"],
-        "rt_priority": rt_priority if got_priority["ok"] else 0,
+        "missed": int(np.sum(late > half)),
+        **_miss_figures(late, dt),
+        "run_delay_s": got["run_delay_s"],
+        "miss_trace": got["miss_trace"],
+        "rt_priority": rt_priority if got["priority"] else 0,
     }
 
 
@@ -463,8 +470,7 @@ def run_bench(
             "exoapp": {
                 "late_s": late,
                 "missed": loop["missed"],
-                "miss_episodes": miss_episodes(late_all, 1.0 / lc.rate_hz),
-                "missed_late_s": float(late_all[late_all > 0.5 / lc.rate_hz].sum()),
+                **_miss_figures(late_all, 1.0 / lc.rate_hz),
                 "run_delay_s": summary.get("control_run_delay_s"),
                 "miss_trace": summary.get("miss_trace"),
                 "ticks": summary["ticks"],

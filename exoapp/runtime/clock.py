@@ -44,6 +44,13 @@ class WallClock:
             pass
 
 
+_SCHEDSTAT = "/proc/thread-self/schedstat"  # "<on-CPU ns> <run-delay ns> <timeslices>"
+
+
+def _run_delay_ns(schedstat: bytes) -> int:
+    return int(schedstat.split()[1])
+
+
 def thread_run_delay_s() -> float | None:
     """Time the calling thread has spent runnable but waiting for a CPU (Linux schedstat), or None.
 
@@ -52,8 +59,8 @@ def thread_run_delay_s() -> float | None:
     itself stalled, which the guest kernel cannot see (docs/runtime.md).
     """
     try:
-        with open("/proc/thread-self/schedstat", encoding="ascii") as f:
-            return int(f.read().split()[1]) * 1e-9
+        with open(_SCHEDSTAT, "rb") as f:
+            return _run_delay_ns(f.read()) * 1e-9
     except (OSError, ValueError, IndexError):
         return None
 
@@ -76,14 +83,14 @@ class MissTrace:
         self._fd = -1
         self._before = 0
         with contextlib.suppress(OSError):
-            self._fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self._fd = os.open(_SCHEDSTAT, os.O_RDONLY)
 
     @property
     def available(self) -> bool:
         return self._fd >= 0
 
     def _read_ns(self) -> int:
-        return int(os.pread(self._fd, 64, 0).split()[1])
+        return _run_delay_ns(os.pread(self._fd, 64, 0))
 
     def mark(self) -> None:
         """Call just before sleeping until the deadline."""
