@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from exoapp.bench import miss_episodes
 from exoapp.cli import app
+from exoapp.runtime.clock import MissTrace
 
 COMPONENTS = (
     "simulation_step",
@@ -118,4 +119,4 @@ def test_bare_loop_traces_its_misses_when_asked() -> None:
     traced = bare_loop(0.3, trace_cpu_wait=True)
     tr = traced["miss_trace"]
     assert tr is not None and tr["misses"] == traced["missed"] and 0 <= tr["cpu_bound"] <= tr["misses"]
-    assert len(tr["first"]) == min(tr["misses"], 200)
+    assert len(tr["first"]) == min(tr["misses"], MissTrace.KEEP)

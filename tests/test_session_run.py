@@ -15,6 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from exoapp.cli import app
+from exoapp.runtime.clock import MissTrace
 from exoapp.sessions import readers
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -244,7 +245,7 @@ def test_realtime_summary_says_how_long_the_control_thread_waited_for_a_cpu(
     tmp_path: Path, traced: bool
 ) -> None:
     """summary.json: control_run_delay_s in every realtime run; miss_trace with loop.trace_cpu_wait,
-    one entry per missed deadline the summary counts."""
+    counting every missed deadline the summary counts and listing the first MissTrace.KEEP."""
     args = ["run", "--mode", "hold", "--duration", "1.5", "--realtime", "--quiet"]
     args += ["--sessions", str(tmp_path)]
     if traced:
@@ -260,5 +261,6 @@ def test_realtime_summary_says_how_long_the_control_thread_waited_for_a_cpu(
         assert summary["miss_trace"] is None
         return
     tr = summary["miss_trace"]
-    assert tr["misses"] == summary["loop"]["missed"] == len(tr["first"])
+    assert tr["misses"] == summary["loop"]["missed"]
+    assert len(tr["first"]) == min(tr["misses"], MissTrace.KEEP)
     assert all(m["late_s"] > 0.5e-3 and m["cpu_wait_s"] >= 0.0 for m in tr["first"])

@@ -75,7 +75,9 @@ class MissTrace:
     before each sleep costs a microsecond or two a tick. Create and use it in the traced thread.
     """
 
-    def __init__(self, keep: int = 200) -> None:
+    KEEP = 200  # misses listed one by one in the summary; the count covers them all
+
+    def __init__(self, keep: int = KEEP) -> None:
         self.keep = keep
         self.misses = 0
         self.cpu_bound = 0  # misses where the CPU wait was at least half the lateness
