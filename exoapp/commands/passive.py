@@ -90,6 +90,72 @@ def passive_cmd(
         typer.echo(f"  {'ok  ' if v else 'FAIL'} {k}")
 
 
+@eval_app.command("score-lever")
+def score_lever_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    seed: Annotated[int, typer.Option(help="random seed, the same for every session")] = 0,
+    n_lifts: Annotated[int, typer.Option(help="refined exploration lifts per session")] = 14,
+    s_weight: Annotated[
+        list[float] | None,
+        typer.Option(help="refinement.s_weight of one session (repeat; default 1, 0.1, 0.01, 0)"),
+    ] = None,
+    sessions: Annotated[
+        Path | None, typer.Option(help="keep the sessions in this folder (default: a temporary one)")
+    ] = None,
+) -> None:
+    """Can the refinement's s-term lower the diffusion detector's score in passive following?
+    Sessions at several w_s, the score's gradient as a lever, the interaction torque's response to
+    the plan (exoapp/eval/score_lever.py)."""
+    from exoapp.eval.score_lever import S_WEIGHTS, run
+
+    if n_lifts < 1:
+        fail(ExoappError(f"--n-lifts {n_lifts}: at least 1"))
+    try:
+        res = run(
+            seed=seed,
+            n_lifts=n_lifts,
+            s_weights=tuple(s_weight) if s_weight else S_WEIGHTS,
+            sessions_dir=sessions,
+            progress=None if as_json else typer.echo,
+        )
+    except ExoappError as e:
+        fail(e)
+        return
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    typer.echo(f"passive following, {res['scenario']}, seed {seed}, the diffusion detector's score")
+    head = f"{'w_s':>6}  {'mean lift score':>15}  {'anomalous':>9}  {'largest plan - reference (deg)':>30}"
+    typer.echo(head)
+    for r in res["sweep"]:
+        typer.echo(
+            f"{r['s_weight']:6g}  {_f(r['mean_lift_score']):>15}  "
+            f"{r['anomalous_lifts']:>4} of {len(r['lift_scores']):<2}"
+            f"  {max(r['lift_plan_max_deg'], default=0.0):30.2f}"
+        )
+    for k in ("normal", "anomalous"):
+        v = res["lever"][k]
+        if v is None:
+            continue
+        typer.echo(
+            f"lever, {v['windows']} {k} windows: median s {v['score_median']:.3f}, "
+            f"|ds/dtau_e| median {v['grad_norm_median']:.3f} /N·m"
+        )
+        for e in (x for x in v if x.startswith("eps_")):
+            c = v[e]
+            typer.echo(
+                f"  step {e[4:]} N·m along -grad: predicted {c['predicted_change_median']:+.3f}, "
+                f"actual {c['actual_change_median']:+.3f} (lowered in {100 * c['lowered_fraction']:.0f} %)"
+            )
+    for j, v in res["response"].items():
+        mdl = res["model_tau_e_per_rad"][j]
+        typer.echo(
+            f"{j}: tau_e per rad of q_d - q_r: first tap {v['tau_e_first_tap_Nm_per_rad']:.1f}, "
+            f"held {v['tau_e_held_Nm_per_rad']:.1f} (eq. 11 holds {mdl['at_high_score']:.0f} to "
+            f"{mdl['at_low_score']:.0f}); q follows at {v['q_held_per_rad']:.2f}"
+        )
+
+
 def patients_cmd(
     profiles: Annotated[
         Path | None, typer.Option(help="profiles folder (default passive.profiles_dir)")
