@@ -163,6 +163,9 @@ def mirroring_cmd(
         Path | None, typer.Option(help="friction TOML (default: calibrate first, same seed)")
     ] = None,
     sessions: Annotated[Path, typer.Option(help="folder for the session")] = Path("sessions"),
+    config: Annotated[
+        Path | None, typer.Option(help="config TOML for the session (docs/config.md), e.g. the detector's")
+    ] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
     """Figure 18: mirror a UE-ADL trial under the paper's constraints on joints 1, 2 and 4; the
@@ -177,6 +180,7 @@ def mirroring_cmd(
                 predictor=predictor,
                 friction=friction,
                 sessions_dir=sessions,
+                config=config,
                 progress=bar,
             )
     except ExoappError as e:
@@ -197,4 +201,10 @@ def mirroring_cmd(
     typer.echo(row("command beyond range, max (deg)", r["max_command_excursion_deg"]))
     typer.echo(row("arm beyond range, max (deg)", r["max_excursion_deg"]))
     typer.echo(row("reference held (fraction)", r["held_fraction"]))
+    if r["config"]:
+        sc, w = r["anomaly_score_mean"], r["w_mean"]
+        typer.echo(
+            f"  config {r['config']}: mean anomaly score {'n/a' if sc is None else f'{sc:.3f}'}, "
+            f"mean w(s) {'n/a' if w is None else f'{w:.3f}'}"
+        )
     typer.echo(f"session: {r['session']}")

@@ -36,6 +36,7 @@ def run(
     predictor: str = "auto",
     friction: Path | None = None,
     sessions_dir: Path = Path("sessions"),
+    config: Path | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     from exoapp.control.friction_calibration import CalibrationOptions, calibrate_friction
@@ -64,6 +65,7 @@ def run(
             sessions_dir=sessions_dir,
             mode_options={**PAPER_RANGE_OPTIONS, "predictor": predictor},
             overrides={"controller": {"friction_file": str(Path(friction).resolve())}},
+            config=config,
         ),
         progress=bar("mirror"),
     )
@@ -86,4 +88,7 @@ def run(
         "held_fraction": m["held_fraction"],
         "controller_rmse_deg": s.get("tracking_rmse_deg"),
         "refinement": m["refinement"],
+        "config": str(config) if config else None,
+        "anomaly_score_mean": s.get("anomaly_score_mean"),  # 0 unless the config enables a detector
+        "w_mean": s.get("w_mean"),
     }
