@@ -41,30 +41,33 @@ RESPONSE_JOINTS = (1, 3)  # joints 2 and 4 (0-based): the lift's shoulder and el
 ANOMALOUS_S = 0.45  # as exoapp.eval.passive: w(s) of eq. (40) at its floor
 
 
-def _session(args: tuple[float, int, int, str]) -> str:
-    """One passive session with the live diffusion detector at s_weight (in a child process)."""
+def _session(args: tuple[float, int, int, str]) -> tuple[str, str]:
+    """One passive session with the live diffusion detector at s_weight (in a child process):
+    ("ok", its folder) or ("error", why), since an ExoappError does not survive the pickling back."""
     s_weight, seed, n_lifts, root = args
     from exoapp.config import AppConfig
+    from exoapp.errors import ExoappError
     from exoapp.runtime.session import RunOptions, run_session
 
     pc = AppConfig().passive
     cycles = 1 + pc.eval_repetitions + n_lifts  # the warm-up, the original assistance, the lifts
-    p = run_session(
-        RunOptions(
-            mode="passive",
-            scenario=SCENARIO,  # type: ignore[arg-type]
-            duration_s=cycles * (pc.lift_s + pc.lower_s) + 1.0,
-            seed=seed,
-            sessions_dir=Path(root) / f"w{s_weight:g}",
-            mode_options={"refine": True, "score": "auto"},
-            overrides={
-                "detector": {"enabled": True, "model": "diffusion"},
-                "refinement": {"s_weight": s_weight},
-                "recorder": {"rerun": False},
-            },
-        )
+    opts = RunOptions(
+        mode="passive",
+        scenario=SCENARIO,  # type: ignore[arg-type]
+        duration_s=cycles * (pc.lift_s + pc.lower_s) + 1.0,
+        seed=seed,
+        sessions_dir=Path(root) / f"w{s_weight:g}",
+        mode_options={"refine": True, "score": "auto"},
+        overrides={
+            "detector": {"enabled": True, "model": "diffusion"},
+            "refinement": {"s_weight": s_weight},
+            "recorder": {"rerun": False},
+        },
     )
-    return str(p)
+    try:
+        return "ok", str(run_session(opts))
+    except ExoappError as e:
+        return "error", f"s_weight {s_weight:g}: {e}"
 
 
 def lifts(session: Path) -> list[dict[str, Any]]:
@@ -176,8 +179,8 @@ def run(
     from exoapp.errors import ExoappError
     from exoapp.sessions.readers import signals_numpy
 
-    if not s_weights or max(s_weights) <= 0.0:
-        raise ExoappError("eval score-lever: give at least one positive s_weight")
+    if not s_weights or max(s_weights) <= 0.0 or min(s_weights) < 0.0:
+        raise ExoappError("eval score-lever: s_weight must be >= 0, and at least one positive")
     cfg = AppConfig()
     tmp = None
     if sessions_dir is None:
@@ -189,7 +192,11 @@ def run(
             progress(f"{len(s_weights)} passive sessions with the diffusion detector, two at a time")
         jobs = [(float(w), seed, n_lifts, str(sessions_dir)) for w in s_weights]
         with mp.get_context("spawn").Pool(min(2, len(jobs))) as pool:
-            paths = pool.map(_session, jobs)
+            done = pool.map(_session, jobs)
+        failed = [msg for status, msg in done if status != "ok"]
+        if failed:
+            raise ExoappError("eval score-lever: " + "; ".join(failed))
+        paths = [msg for _, msg in done]
         sweep = []
         for w, p in zip(s_weights, paths, strict=True):
             ls = lifts(Path(p))
