@@ -18,6 +18,19 @@ class ExoappError(Exception):
     def __str__(self) -> str:
         return f"{self.message} ({self.hint})" if self.hint else self.message
 
+    def __reduce__(self) -> tuple[object, ...]:
+        # Rebuilt from its attributes, not by calling __init__ again (whose signature differs
+        # between subclasses), so an error raised in a child process (multiprocessing) reaches
+        # the parent as itself, with its message and hint.
+        return (_rebuild, (type(self), self.args, self.__dict__.copy()))
+
+
+def _rebuild(cls: type[ExoappError], args: tuple[object, ...], state: dict[str, object]) -> ExoappError:
+    e = cls.__new__(cls)
+    Exception.__init__(e, *args)
+    e.__dict__.update(state)
+    return e
+
 
 class ConfigError(ExoappError):
     """A config or scenario value is unknown, of the wrong type or out of range."""

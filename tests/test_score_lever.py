@@ -100,10 +100,8 @@ def test_a_short_run_end_to_end(tmp_path) -> None:  # type: ignore[no-untyped-de
         assert r["model_tau_e_per_rad"][j]["at_low_score"] == pytest.approx(-100.0, rel=1e-3)
 
 
-def test_a_session_that_cannot_start_comes_back_as_a_message(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from exoapp.eval.score_lever import _session
+def test_a_bad_s_weight_is_refused_before_any_session() -> None:
+    from exoapp.errors import ExoappError
 
-    status, msg = _session((-1.0, 0, 1, str(tmp_path)))  # the config refuses a negative w_s
-    assert status == "error" and "s_weight -1" in msg and "s_weight" in msg.split(":", 1)[1]
-    with pytest.raises(Exception, match="s_weight must be >= 0"):
-        run(s_weights=(-1.0, 1.0), sessions_dir=tmp_path)
+    with pytest.raises(ExoappError, match="s_weight must be >= 0"):
+        run(s_weights=(-1.0, 1.0))

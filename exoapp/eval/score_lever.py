@@ -41,12 +41,10 @@ RESPONSE_JOINTS = (1, 3)  # joints 2 and 4 (0-based): the lift's shoulder and el
 ANOMALOUS_S = 0.45  # as exoapp.eval.passive: w(s) of eq. (40) at its floor
 
 
-def _session(args: tuple[float, int, int, str]) -> tuple[str, str]:
-    """One passive session with the live diffusion detector at s_weight (in a child process):
-    ("ok", its folder) or ("error", why), since an ExoappError does not survive the pickling back."""
+def _session(args: tuple[float, int, int, str]) -> str:
+    """One passive session with the live diffusion detector at s_weight (in a child process)."""
     s_weight, seed, n_lifts, root = args
     from exoapp.config import AppConfig
-    from exoapp.errors import ExoappError
     from exoapp.runtime.session import RunOptions, run_session
 
     pc = AppConfig().passive
@@ -64,10 +62,7 @@ def _session(args: tuple[float, int, int, str]) -> tuple[str, str]:
             "recorder": {"rerun": False},
         },
     )
-    try:
-        return "ok", str(run_session(opts))
-    except ExoappError as e:
-        return "error", f"s_weight {s_weight:g}: {e}"
+    return str(run_session(opts))
 
 
 def lifts(session: Path) -> list[dict[str, Any]]:
@@ -192,11 +187,7 @@ def run(
             progress(f"{len(s_weights)} passive sessions with the diffusion detector, two at a time")
         jobs = [(float(w), seed, n_lifts, str(sessions_dir)) for w in s_weights]
         with mp.get_context("spawn").Pool(min(2, len(jobs))) as pool:
-            done = pool.map(_session, jobs)
-        failed = [msg for status, msg in done if status != "ok"]
-        if failed:
-            raise ExoappError("eval score-lever: " + "; ".join(failed))
-        paths = [msg for _, msg in done]
+            paths = pool.map(_session, jobs)  # a session's ExoappError is raised here
         sweep = []
         for w, p in zip(s_weights, paths, strict=True):
             ls = lifts(Path(p))
