@@ -133,6 +133,12 @@ def run(
     typer.echo("  " + summary_line(s))
     if s.get("safety_events"):
         typer.echo(f"  safety events: {len(s['safety_events'])} (see events.jsonl)")
+    if (s.get("events_by_kind") or {}).get("detector.untrained_mode"):
+        from exoapp.sessions.readers import read_events
+
+        for e in read_events(path):
+            if e["kind"] == "detector.untrained_mode":
+                typer.echo(f"  warning: {e['message']}")
     typer.echo(f"  view it: exoapp view {path}")
     typer.echo(f"  report:  exoapp report {path}")
 

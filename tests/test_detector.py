@@ -267,6 +267,32 @@ def test_session_records_the_live_score_and_w(tiny_weights: dict[str, Path], tmp
 
     k = np.flatnonzero(t > 1.2)[0]  # w(s) of the recorded score, eq. (40)
     assert w[k] == pytest.approx(weighting(float(s[k]), ControllerConfig()))
+    # hold is none of the modes the weights were trained on: the session says so, once.
+    from exoapp.detect.live import trained_modes
+    from exoapp.sessions.readers import read_events
+
+    trained = trained_modes(tiny_weights["diffusion"])
+    assert trained is not None and "hold" not in trained and "transparent" in trained
+    (ev,) = [e for e in read_events(p) if e["kind"] == "detector.untrained_mode"]
+    assert ev["trained_modes"] == sorted(trained) and "not on hold" in ev["message"]
+
+
+def test_trained_modes_come_from_the_model_card(tmp_path: Path) -> None:
+    import json
+
+    from exoapp.detect.live import trained_modes
+
+    w = tmp_path / "det.safetensors"
+    assert trained_modes(w) is None  # no card
+    card = tmp_path / "det.card.json"
+    card.write_text("{not json")
+    assert trained_modes(w) is None
+    names = ["20261214-195052-transparent", "20261214-195300-track", "20261214-195301-track", "odd"]
+    card.write_text(json.dumps({"sessions": [{"session": n} for n in names]}))
+    assert trained_modes(w) == {"transparent", "track"}
+    card.write_text(json.dumps({"sessions": []}))
+    assert trained_modes(w) is None
+    assert trained_modes(None) is None
 
 
 def test_detector_failure_makes_a_safe_stop(
@@ -378,3 +404,19 @@ def test_the_paper_protocol_runs_each_scenario_in_its_experiment_mode() -> None:
     assert paper_mode([{"kind": "deviation"}, {"kind": "deviation"}]) == "track"
     with pytest.raises(ExoappError, match="need different modes"):
         paper_mode([{"kind": "tremor"}, {"kind": "excessive"}])
+
+
+def test_run_warns_when_the_detector_runs_outside_its_training_modes(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from exoapp.cli import app
+
+    cfg = tmp_path / "det.toml"
+    cfg.write_text("[detector]\nenabled = true\n\n[recorder]\nrerun = false\n")
+    base = ["run", "--duration", "1", "--quiet", "--config", str(cfg), "--sessions", str(tmp_path / "s")]
+    hold = CliRunner().invoke(app, [*base, "--mode", "hold"])
+    assert hold.exit_code == 0, hold.output
+    assert "warning: the detector was trained on track and transparent sessions, not on hold" in hold.output
+    transparent = CliRunner().invoke(app, [*base, "--mode", "transparent"])
+    assert transparent.exit_code == 0, transparent.output
+    assert "warning" not in transparent.output

@@ -159,6 +159,27 @@ def load_scorer(
     return VaeDetector.load(p, threads=threads)
 
 
+def trained_modes(weights: Path | str | None) -> frozenset[str] | None:
+    """The modes of the sessions a detector was trained on, from the model card beside its
+    weights (session folders are named ``<date>-<time>-<mode>``); None when there is no card or
+    it lists no sessions. A score outside these modes is outside what the detector has seen: a
+    normal active-mirroring session scores as anomalous throughout (docs/mirroring.md)."""
+    import json
+
+    from exoapp.learn.weights import card_paths
+
+    if weights is None:
+        return None
+    try:
+        card = json.loads(card_paths(weights)[0].read_text())
+    except (OSError, ValueError):
+        return None
+    sessions = card.get("sessions") if isinstance(card, dict) else None
+    names = [e.get("session", "") for e in sessions or [] if isinstance(e, dict)]
+    modes = frozenset(parts[2] for n in names if len(parts := str(n).split("-", 2)) == 3)
+    return modes or None
+
+
 def from_config(cfg: Any) -> LiveDetector:
     """The LiveDetector of an AppConfig's ``detector`` section (raises before a session is written)."""
     d = cfg.detector
