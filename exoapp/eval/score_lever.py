@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from exoapp.eval.passive import SCENARIO
+from exoapp.eval.passive import ANOMALOUS_S, SCENARIO
 
 S_WEIGHTS = (1.0, 0.1, 0.01, 0.0)
 EPS_NM = (0.2, 0.5, 1.0)  # τ_e steps of the lever check, N·m
@@ -38,7 +38,6 @@ FIR_S = 0.15  # length of the response fit
 FIR_STEP = 5  # ticks between the fit's taps
 HIGHPASS_HZ = 2.0
 RESPONSE_JOINTS = (1, 3)  # joints 2 and 4 (0-based): the lift's shoulder and elbow
-ANOMALOUS_S = 0.45  # as exoapp.eval.passive: w(s) of eq. (40) at its floor
 
 
 def _session(args: tuple[float, int, int, str]) -> str:

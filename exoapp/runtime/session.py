@@ -178,14 +178,11 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
         q_limits_rad=(limits.q_min, limits.q_max),
     )
     live_detector = None
-    trained: frozenset[str] | None = None  # the modes the detector was trained on (its model card)
     proc_detector: Any = None
     if cfg.detector.enabled:  # detector (issue 7): load the weights before anything is written
         from exoapp.detect.live import from_config as _live_detector
-        from exoapp.detect.live import trained_modes
 
         live_detector = _live_detector(cfg)
-        trained = trained_modes(live_detector.scorer.path)
     mode.prepare(cfg, opts.mode_options, Path(opts.sessions_dir))  # weights, profiles: before writing
     with open_backend(opts, cfg, scenario, opts.seed, q0) as backend:
         recorder = RecorderProcess(
@@ -223,14 +220,17 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             loop.rt_priority = cfg.loop.rt_priority
             loop.overrun_burst = cfg.loop.overrun_burst
             loop.trace_cpu_wait = cfg.loop.trace_cpu_wait
-            if live_detector is not None and trained is not None and opts.mode not in trained:
-                events(
-                    "detector.untrained_mode",
-                    f"the detector was trained on {' and '.join(sorted(trained))} sessions, not on "
-                    f"{opts.mode}: its score here is outside what it has seen (docs/detector.md)",
-                    trained_modes=sorted(trained),
-                )
             if live_detector is not None:  # detector: push() in the tick, scoring as a worker
+                from exoapp.detect.live import trained_modes
+
+                trained = trained_modes(live_detector.scorer.path)  # from its model card
+                if trained is not None and opts.mode not in trained:
+                    events(
+                        "detector.untrained_mode",
+                        f"the detector was trained on {' and '.join(sorted(trained))} sessions, not "
+                        f"on {opts.mode}: its score here is outside what it has seen (docs/detector.md)",
+                        trained_modes=sorted(trained),
+                    )
                 if opts.realtime:  # score in a worker process: torch in a thread holds the GIL
                     from exoapp.detect.process import ProcessLiveDetector
 
