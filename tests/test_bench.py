@@ -61,7 +61,7 @@ def test_miss_episodes_groups_a_stall_and_times_the_gaps() -> None:
     }
 
 
-def test_bench_json_reports_every_figure(tmp_path: Path) -> None:
+def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  # mirror-ueadl: a UE-ADL trial
     history = tmp_path / "history.jsonl"
     res = CliRunner().invoke(
         app,

@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 from exoapp.cli import app
 
 
-def test_eval_mirroring_runs_its_session_under_the_given_config(tmp_path: Path) -> None:
+def test_eval_mirroring_runs_its_session_under_the_given_config(tmp_path: Path, ueadl: Path) -> None:
+    """The scenario plays a UE-ADL trial."""
     friction = tmp_path / "friction.toml"  # no compensation: skips the calibration run
     zeros = "".join(f"{k} = [0.0, 0.0, 0.0]\n" for k in ("abar", "bbar", "cbar"))
     friction.write_text("[friction]\n" + zeros)

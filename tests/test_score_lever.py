@@ -85,7 +85,8 @@ def test_response_tells_a_held_lever_from_a_passing_one() -> None:
         assert r_pass[j]["q_held_per_rad"] == pytest.approx(1.0, abs=0.05)
 
 
-def test_a_short_run_end_to_end(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_a_short_run_end_to_end(tmp_path, ueadl) -> None:  # type: ignore[no-untyped-def]
+    """The passive task's demonstrations are UE-ADL trials."""
     r = run(seed=0, n_lifts=1, s_weights=(1.0, 0.0), sessions_dir=tmp_path)
     a, b = r["sweep"]
     assert (a["s_weight"], b["s_weight"]) == (1.0, 0.0)
