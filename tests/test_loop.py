@@ -186,3 +186,34 @@ def test_miss_trace_counts_a_miss_as_cpu_bound_by_its_wait() -> None:
         "cpu_bound": 1,
         "first": [{"tick": 5, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(9e-4)}],
     }
+
+
+def test_an_estop_latched_after_apply_stops_that_ticks_command() -> None:
+    """Another thread (the operator's second Ctrl-C) may latch the e-stop between the safety
+    layer's apply() and the write: that tick's command must not go out, and the row must say so."""
+    loop, be, ring, _ = _loop({}, duration=1.0)
+    sent: list[tuple[object, float]] = []
+    be.write = lambda cmd: sent.append((cmd.mode, float(np.abs(cmd.u).max())))  # type: ignore[method-assign]
+    estops: list[int] = []
+    be.estop = lambda: estops.append(len(sent))  # type: ignore[method-assign]
+    safety = loop.safety
+    apply = safety.apply
+
+    def apply_then_estop(t, s, u):  # type: ignore[no-untyped-def]
+        cmd = apply(t, s, u)
+        if len(sent) == 300:  # as if latched from another thread right after this apply()
+            cmd.u[:] = 1.0  # a torque that would go out
+            safety.estop("second Ctrl-C")
+        return cmd
+
+    safety.apply = apply_then_estop  # type: ignore[method-assign]
+    loop.run(1.0)
+    rows = ring.drain()
+    from exoapp.backends.base import DriveMode
+
+    assert sent[299][0] is DriveMode.TORQUE and sent[300] == (DriveMode.OFF, 0.0)
+    assert estops == [300]  # the drives are told before that tick's write
+    state = rows[:, COLUMNS.index("safety_state")]
+    u = rows[:, [COLUMNS.index(f"u_{i}") for i in range(1, 6)]]
+    assert state[300] == int(State.ESTOPPED) and np.all(state[:300] != int(State.ESTOPPED))
+    assert np.abs(u[state == int(State.ESTOPPED)]).max() == 0.0

@@ -38,6 +38,8 @@ _I_SCORE, _I_W, _I_LATE = SLICES["anomaly_score"].start, SLICES["w"].start, SLIC
 _I_OVERRUN, _I_STATE = SLICES["overrun"].start, SLICES["safety_state"].start
 _I_FLAGS, _I_TICK_S = SLICES["safety_flags"].start, SLICES["tick_s"].start
 _TORQUE = DriveMode.TORQUE
+_OFF = DriveMode.OFF
+_ESTOPPED = State.ESTOPPED
 
 
 @dataclass
@@ -220,14 +222,22 @@ class ControlLoop:
                     s.q, s.qd, s.thetad, s.tau_e, ref.q_d, ref.qd_d, ref.qdd_d, ref.anomaly_score
                 )
                 cmd = self.safety.apply(t, s, u)
-                if self.safety.state == State.ESTOPPED and not self._estop_sent:
-                    self.backend.estop()  # drives off at the backend too, latched
-                    self._estop_sent = True
                 # ---- record what this tick saw, before write() refreshes the sensors in place
                 row[_I_T] = wake - t0 if realtime else t
                 row[_I_TICK] = k
                 rec.record_sensors(s)
                 row[_I_LABEL] = 1.0 if self._truth and self._truth["label_anomaly"] else 0.0
+                # The state the command goes out under. An e-stop latched by another thread since
+                # apply() (the operator's second Ctrl-C) stops this tick's command too, rather
+                # than the next tick's.
+                state = safety.state
+                if state is _ESTOPPED:
+                    if cmd.mode is not _OFF:
+                        cmd.u[:] = 0.0
+                        cmd.mode = _OFF
+                    if not self._estop_sent:
+                        self.backend.estop()  # drives off at the backend too, latched
+                        self._estop_sent = True
                 self.backend.write(cmd)
                 rec.record_command(ref, self.ctrl.z, cmd.u if cmd.mode == _TORQUE else 0.0)
                 row[_I_SCORE] = ref.anomaly_score
@@ -235,7 +245,7 @@ class ControlLoop:
                 row[_I_LATE] = late
                 overrun = late > half
                 row[_I_OVERRUN] = 1.0 if overrun else 0.0
-                row[_I_STATE] = int(safety.state)
+                row[_I_STATE] = int(state)
                 row[_I_FLAGS] = safety.flag_bits
                 if overrun:
                     if trace is not None:
