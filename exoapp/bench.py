@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from exoapp.runtime.clock import MissTrace, WallClock, thread_run_delay_s
+from exoapp.runtime.clock import MissTrace, WallClock, machine_steal_s, thread_run_delay_s
 
 NOT_YET = "not implemented yet (issue {n})"
 
@@ -93,7 +93,8 @@ def bare_loop(
     n = round(duration_s * rate_hz)
     late = np.zeros(n)
     # What the loop's thread found out, for the return value below.
-    got: dict[str, Any] = {"priority": rt_priority == 0, "run_delay_s": None, "miss_trace": None}
+    got: dict[str, Any] = {"priority": rt_priority == 0, "miss_trace": None}
+    got["run_delay_s"] = got["steal_s"] = None
     half = 0.5 * dt
 
     def run() -> None:
@@ -104,7 +105,7 @@ def bare_loop(
             except (PermissionError, OSError):
                 pass
         trace = MissTrace() if trace_cpu_wait else None
-        rd0 = thread_run_delay_s()
+        rd0, steal0 = thread_run_delay_s(), machine_steal_s()
         t0 = clock.now()
         for k in range(n):
             d = t0 + k * dt
@@ -114,7 +115,8 @@ def bare_loop(
             late[k] = lk = clock.now() - d
             if trace is not None and lk > half:
                 trace.miss(k, lk)
-        rd1 = thread_run_delay_s()
+        rd1, steal1 = thread_run_delay_s(), machine_steal_s()
+        got["steal_s"] = None if steal0 is None or steal1 is None else steal1 - steal0
         if trace is not None:
             got["miss_trace"] = trace.close()
         if rd0 is not None and rd1 is not None:
@@ -139,6 +141,7 @@ def bare_loop(
         "missed": int(np.sum(late > half)),
         **_miss_figures(late, dt),
         "run_delay_s": got["run_delay_s"],
+        "steal_s": got["steal_s"],
         "miss_trace": got["miss_trace"],
         "rt_priority": rt_priority if got["priority"] else 0,
     }
@@ -472,6 +475,7 @@ def run_bench(
                 "missed": loop["missed"],
                 **_miss_figures(late_all, 1.0 / lc.rate_hz),
                 "run_delay_s": summary.get("control_run_delay_s"),
+                "steal_s": summary.get("machine_steal_s"),
                 "miss_trace": summary.get("miss_trace"),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
@@ -507,6 +511,7 @@ def run_bench(
         out["fast"] = {
             "realtime_factor_without_models": fast["realtime_factor"],
             "without_models": "hold",
+            "steal_s_without_models": fast.get("machine_steal_s"),  # over its wall time
             "realtime_factor_with_models": with_models,
             "with_models": work["models"] if mode == "mirror" else None,
         }
@@ -642,6 +647,11 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f"beyond the bare loop's beside the models: {beyond}"
         )
     for name, d in rows:
+        if d.get("steal_s") is not None:
+            lines.append(
+                f"  {name}: the hypervisor took {d['steal_s'] * 1e3:.0f} ms of CPU from this machine "
+                "during the loop (steal, all CPUs)"
+            )
         if d.get("run_delay_s") is not None:
             lines.append(
                 f"  {name}: waited {d['run_delay_s'] * 1e3:.1f} ms in all for a CPU; its missed ticks were "
@@ -663,7 +673,10 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}{cpu}")
     lines.append("")
     f = r["fast"]
-    lines.append(f"--fast real-time factor (hold, no models): {f['realtime_factor_without_models']:.1f}x")
+    st = f.get("steal_s_without_models")
+    stolen = "" if st is None else f" (the hypervisor took {st * 1e3:.0f} ms of CPU meanwhile)"
+    rtf = f["realtime_factor_without_models"]
+    lines.append(f"--fast real-time factor (hold, no models): {rtf:.1f}x{stolen}")
     if f.get("realtime_factor_with_models") is not None:
         lines.append(
             f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -16,7 +17,9 @@ from typer.testing import CliRunner
 
 from exoapp.bench import miss_episodes
 from exoapp.cli import app
-from exoapp.runtime.clock import MissTrace
+from exoapp.runtime.clock import MissTrace, _steal_ticks, machine_steal_s
+
+STEAL_REPORTED = machine_steal_s() is not None  # Linux's /proc/stat
 
 COMPONENTS = (
     "simulation_step",
@@ -79,6 +82,9 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
         assert isinstance(lo["missed"], int) and lo["miss_episodes"]["episodes"] <= lo["missed"]
         assert lo["missed_late_s"] >= 0.5e-3 * lo["missed"]
         assert lo["run_delay_s"] is None or lo["run_delay_s"] >= 0.0
+        if STEAL_REPORTED:  # the hypervisor's share over the loop (/proc/stat), on Linux
+            # at most the loop's 2 s on every CPU, with room for the 10 ms resolution
+            assert _number(lo["steal_s"]) and 0.0 <= lo["steal_s"] <= 2.1 * (os.cpu_count() or 1)
     loaded = r["loop"]["bare_under_load"]  # beside a --fast session of the same workload
     assert "note" not in loaded, loaded.get("note")
     assert loaded["ticks"] == 2000 and _number(loaded["late_s"]["p99"]) and "--fast" in loaded["load"]
@@ -96,6 +102,7 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
         assert r["components"][k]["p50_us"] <= r["components"][k]["p99_us"], k
     # 3. simulation speed, with and without the models
     assert _number(r["fast"]["realtime_factor_without_models"])
+    assert not STEAL_REPORTED or r["fast"]["steal_s_without_models"] >= 0.0
     assert _number(r["fast"]["realtime_factor_with_models"])
     # 4. CAN: the load per bus and the round trip per device
     assert r["can"]["bus_load"] and all(_number(b["worst"]) for b in r["can"]["bus_load"].values())
@@ -120,3 +127,12 @@ def test_bare_loop_traces_its_misses_when_asked() -> None:
     tr = traced["miss_trace"]
     assert tr is not None and tr["misses"] == traced["missed"] and 0 <= tr["cpu_bound"] <= tr["misses"]
     assert len(tr["first"]) == min(tr["misses"], MissTrace.KEEP)
+
+
+def test_steal_is_read_from_the_all_cpus_line_of_proc_stat() -> None:
+    stat = (
+        b"cpu  3802683 600317 351751 4312777 24633 0 5008 9032 0 0\n"
+        b"cpu0 1901341 300158 175875 2156388 12316 0 2504 7000 0 0\n"
+        b"cpu1 1901342 300159 175876 2156389 12317 0 2504 2032 0 0\n"
+    )
+    assert _steal_ticks(stat) == 9032  # the 8th figure of "cpu", not of a single CPU's line

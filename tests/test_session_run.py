@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from exoapp.cli import app
-from exoapp.runtime.clock import MissTrace
+from exoapp.runtime.clock import MissTrace, machine_steal_s
 from exoapp.sessions import readers
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -257,6 +257,8 @@ def test_realtime_summary_says_how_long_the_control_thread_waited_for_a_cpu(
     (session,) = [p for p in tmp_path.iterdir() if p.is_dir()]
     summary = json.loads((session / "summary.json").read_text())
     assert summary["control_run_delay_s"] is not None and 0.0 <= summary["control_run_delay_s"] < 1.5
+    if machine_steal_s() is not None:  # the hypervisor's share over the run, all CPUs
+        assert 0.0 <= summary["machine_steal_s"] <= 3.0 * (os.cpu_count() or 1)
     if not traced:
         assert summary["miss_trace"] is None
         return

@@ -65,6 +65,26 @@ def thread_run_delay_s() -> float | None:
         return None
 
 
+def _steal_ticks(stat: bytes) -> int:
+    # "cpu  user nice system idle iowait irq softirq steal ..." (all CPUs, in USER_HZ ticks)
+    return int(stat.split(b"\n", 1)[0].split()[8])
+
+
+def machine_steal_s() -> float | None:
+    """CPU time the hypervisor has taken from this virtual machine so far, all CPUs together
+    (the "steal" column of /proc/stat), or None where the kernel does not report it.
+
+    Read at the start and the end of a loop, the difference is time the guest's CPUs were meant
+    to run and did not: stalls no thread of the guest caused and no guest setting can remove
+    (docs/runtime.md). 10 ms resolution (USER_HZ).
+    """
+    try:
+        with open("/proc/stat", "rb") as f:
+            return _steal_ticks(f.read()) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class MissTrace:
     """For each missed deadline: how long the thread waited for a CPU while it waited for that
     deadline (schedstat, read before each sleep and again after a late wake-up).

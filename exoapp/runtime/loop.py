@@ -28,7 +28,7 @@ from typing import Any
 from exoapp.backends.base import Backend, DriveMode
 from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Controller, Mode, Reference, Worker
-from exoapp.runtime.clock import Clock, MissTrace, thread_run_delay_s
+from exoapp.runtime.clock import Clock, MissTrace, machine_steal_s, thread_run_delay_s
 from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import SLICES, TickRecord
 
@@ -48,6 +48,7 @@ class LoopStats:
     missed: int = 0  # ticks late by more than half a period
     late_max_s: float = 0.0
     run_delay_s: float | None = None  # runnable but off-CPU over the run (realtime; Linux only)
+    steal_s: float | None = None  # CPU time the hypervisor took from the machine over the run
     miss_trace: dict[str, Any] | None = None  # per-miss CPU waits (loop.trace_cpu_wait)
     stopped_by: str = ""
     worker_errors: dict[str, str] = field(default_factory=dict)
@@ -167,6 +168,7 @@ class ControlLoop:
             self._set_priority(self.rt_priority)
         n_total = round(duration_s / dt)
         run_delay0 = thread_run_delay_s() if clock.realtime else None
+        steal0 = machine_steal_s()
         trace = MissTrace() if clock.realtime and self.trace_cpu_wait else None
         n_stop = max(0, n_total - round(self.stop_time_s / dt))
         realtime = clock.realtime
@@ -277,6 +279,8 @@ class ControlLoop:
             self.stop_event.set()
             if run_delay0 is not None and (run_delay1 := thread_run_delay_s()) is not None:
                 self.stats.run_delay_s = run_delay1 - run_delay0
+            if steal0 is not None and (steal1 := machine_steal_s()) is not None:
+                self.stats.steal_s = steal1 - steal0
             if trace is not None:
                 self.stats.miss_trace = trace.close()
             self.stats.ticks = k

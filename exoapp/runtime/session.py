@@ -310,6 +310,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 "mode_summary": mode_summary,
                 "wall_s": wall_s,
                 "control_run_delay_s": stats.run_delay_s,
+                "machine_steal_s": stats.steal_s,
                 "miss_trace": stats.miss_trace,
                 "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
             }
