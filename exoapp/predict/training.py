@@ -19,6 +19,7 @@ import platform
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,12 +112,63 @@ def _card(
     }
 
 
-def train_diffusion(opts: TrainOptions) -> dict[str, Any] | None:
-    """Train, calibrate and save the diffusion predictor; returns the card on rank 0, else None."""
-    from exoapp.eval.predictor import metrics as eval_metrics
+def _train(
+    opts: TrainOptions,
+    *,
+    arch_cls: Callable[..., Any],
+    net_cls: Callable[[Any], torch.nn.Module],
+    loss: Callable[..., torch.Tensor],
+    fit_norm: Callable[[Any, np.ndarray, np.ndarray], None],
+    label: str,
+    evaluate: Callable[[Any, Windows, Windows], tuple[dict[str, Any], str]],
+) -> dict[str, Any] | None:
+    """Steps 1-5 of the module's docstring, the same for both models. ``evaluate(net, test,
+    validation)`` calibrates the trained net on the test windows and returns the card's metrics
+    and the model's one-line description; it runs on rank 0 only."""
     from exoapp.learn.distributed import barrier, init_distributed, shutdown, unwrap_model
     from exoapp.learn.trainer import fit
     from exoapp.learn.weights import save_weights
+
+    torch.set_num_threads(opts.threads)
+    info = init_distributed()
+    try:
+        t0 = time.monotonic()
+        parts, split = _load_split(opts)
+        arch = arch_cls(rate_hz=opts.rate_hz, **opts.arch)
+        torch.manual_seed(opts.seed)
+        net = net_cls(arch)
+        fit_norm(net, parts["train"].past, parts["train"].future)
+        test = parts["test"]
+        history = fit(
+            net,
+            loss,
+            _dataset(parts["train"]),
+            epochs=opts.epochs,
+            batch_size=opts.batch_size,
+            lr=opts.lr,
+            seed=opts.seed,
+            info=info,
+            val=_dataset(test.subset(np.arange(0, len(test), 8))),
+            label=label,
+            weight_decay=opts.weight_decay,
+            schedule="cosine",
+        )
+        card = None
+        if info.is_main:
+            net = unwrap_model(net).cpu().eval()
+            metrics, model = evaluate(net, test, parts["validation"])
+            extra = {"world_size": info.world_size, "model": model}
+            card = _card(opts, split, history, metrics, extra, time.monotonic() - t0)
+            save_weights(opts.out, net.state_dict(), arch=asdict(arch), card=card)
+        barrier(info)
+        return card
+    finally:
+        shutdown(info)
+
+
+def train_diffusion(opts: TrainOptions) -> dict[str, Any] | None:
+    """Train, calibrate and save the diffusion predictor; returns the card on rank 0, else None."""
+    from exoapp.eval.predictor import metrics as eval_metrics
     from exoapp.predict.diffusion import (
         DiffusionArch,
         DiffusionNet,
@@ -126,69 +178,38 @@ def train_diffusion(opts: TrainOptions) -> dict[str, Any] | None:
         fit_normalisation,
     )
 
-    torch.set_num_threads(opts.threads)
-    info = init_distributed()
-    try:
-        t0 = time.monotonic()
-        parts, split = _load_split(opts)
-        arch = DiffusionArch(rate_hz=opts.rate_hz, **opts.arch)
-        torch.manual_seed(opts.seed)
-        net = DiffusionNet(arch)
-        fit_normalisation(net, parts["train"].past, parts["train"].future)
-        test = parts["test"]
-        val_sub = test.subset(np.arange(0, len(test), 8))
-        history = fit(
-            net,
-            diffusion_loss,
-            _dataset(parts["train"]),
-            epochs=opts.epochs,
-            batch_size=opts.batch_size,
-            lr=opts.lr,
-            seed=opts.seed,
-            info=info,
-            val=_dataset(val_sub),
-            label="training the diffusion predictor",
-            weight_decay=opts.weight_decay,
-            schedule="cosine",
-        )
-        card = None
-        if info.is_main:
-            net = unwrap_model(net).cpu().eval()  # type: ignore[assignment]
-            pred = IntentionPredictor(net, samples=32, seed=0)
-            cal = test.subset(np.arange(0, len(test), CAL_STRIDE))
-            calibrate(pred, cal.past, cal.future)
-            val = parts["validation"]
-            pred.reseed()
-            m, s = pred.predict_many(val.past)
-            full = eval_metrics(m, s, val.future)
-            pred.reseed()
-            sub = val.subset(np.arange(0, len(val), CARD_SUBSET_STRIDE))
-            m, s = pred.predict_many(sub.past)
-            subset = eval_metrics(m, s, sub.future)
-            metrics = {
-                "validation": full,
-                f"validation_every_{CARD_SUBSET_STRIDE}th": subset,
-                "eval": {"samples": 32, "ddim_steps": pred.ddim_steps, "seed": 0},
-                "calibration": f"std_cal fitted on every {CAL_STRIDE}nd test window for 95 % inside ±2 std",
-            }
-            extra = {
-                "world_size": info.world_size,
-                "model": "conditional DDPM, GRU context + transformer denoiser",
-            }
-            card = _card(opts, split, history, metrics, extra, time.monotonic() - t0)
-            save_weights(opts.out, net.state_dict(), arch=asdict(arch), card=card)
-        barrier(info)
-        return card
-    finally:
-        shutdown(info)
+    def evaluate(net: DiffusionNet, test: Windows, val: Windows) -> tuple[dict[str, Any], str]:
+        pred = IntentionPredictor(net, samples=32, seed=0)
+        cal = test.subset(np.arange(0, len(test), CAL_STRIDE))
+        calibrate(pred, cal.past, cal.future)
+        pred.reseed()
+        m, s = pred.predict_many(val.past)
+        full = eval_metrics(m, s, val.future)
+        pred.reseed()
+        sub = val.subset(np.arange(0, len(val), CARD_SUBSET_STRIDE))
+        m, s = pred.predict_many(sub.past)
+        metrics = {
+            "validation": full,
+            f"validation_every_{CARD_SUBSET_STRIDE}th": eval_metrics(m, s, sub.future),
+            "eval": {"samples": 32, "ddim_steps": pred.ddim_steps, "seed": 0},
+            "calibration": f"std_cal fitted on every {CAL_STRIDE}nd test window for 95 % inside ±2 std",
+        }
+        return metrics, "conditional DDPM, GRU context + transformer denoiser"
+
+    return _train(
+        opts,
+        arch_cls=DiffusionArch,
+        net_cls=DiffusionNet,
+        loss=diffusion_loss,
+        fit_norm=fit_normalisation,
+        label="training the diffusion predictor",
+        evaluate=evaluate,
+    )
 
 
 def train_cnn_lstm(opts: TrainOptions) -> dict[str, Any] | None:
     """Train, calibrate and save the CNN-LSTM baseline; returns the card on rank 0, else None."""
     from exoapp.eval.predictor import metrics as eval_metrics
-    from exoapp.learn.distributed import barrier, init_distributed, shutdown, unwrap_model
-    from exoapp.learn.trainer import fit
-    from exoapp.learn.weights import save_weights
     from exoapp.predict.cnn_lstm import (
         CnnLstmArch,
         CnnLstmNet,
@@ -197,50 +218,27 @@ def train_cnn_lstm(opts: TrainOptions) -> dict[str, Any] | None:
         fit_normalisation,
     )
 
-    torch.set_num_threads(opts.threads)
-    info = init_distributed()
-    try:
-        t0 = time.monotonic()
-        parts, split = _load_split(opts)
-        arch = CnnLstmArch(rate_hz=opts.rate_hz, **opts.arch)
-        torch.manual_seed(opts.seed)
-        net = CnnLstmNet(arch)
-        fit_normalisation(net, parts["train"].past, parts["train"].future)
-        test = parts["test"]
-        history = fit(
-            net,
-            cnn_lstm_loss,
-            _dataset(parts["train"]),
-            epochs=opts.epochs,
-            batch_size=opts.batch_size,
-            lr=opts.lr,
-            seed=opts.seed,
-            info=info,
-            val=_dataset(test.subset(np.arange(0, len(test), 8))),
-            label="training the CNN-LSTM",
-            weight_decay=opts.weight_decay,
-            schedule="cosine",
-        )
-        card = None
-        if info.is_main:
-            net = unwrap_model(net).cpu().eval()  # type: ignore[assignment]
-            pred = CnnLstmPredictor(net)
-            cal = test.subset(np.arange(0, len(test), CAL_STRIDE))
-            pred.calibrate(cal.past, cal.future)
-            val = parts["validation"]
-            m, s = pred.predict_many(val.past)
-            full = eval_metrics(m, s, val.future)
-            sub = val.subset(np.arange(0, len(val), CARD_SUBSET_STRIDE))
-            m, s = pred.predict_many(sub.past)
-            metrics = {
-                "validation": full,
-                f"validation_every_{CARD_SUBSET_STRIDE}th": eval_metrics(m, s, sub.future),
-                "calibration": f"pred_std = q95(|error|)/2 on every {CAL_STRIDE}nd test window",
-            }
-            extra = {"world_size": info.world_size, "model": "CNN-LSTM (Kim and Cho 2019 style)"}
-            card = _card(opts, split, history, metrics, extra, time.monotonic() - t0)
-            save_weights(opts.out, net.state_dict(), arch=asdict(arch), card=card)
-        barrier(info)
-        return card
-    finally:
-        shutdown(info)
+    def evaluate(net: CnnLstmNet, test: Windows, val: Windows) -> tuple[dict[str, Any], str]:
+        pred = CnnLstmPredictor(net)
+        cal = test.subset(np.arange(0, len(test), CAL_STRIDE))
+        pred.calibrate(cal.past, cal.future)
+        m, s = pred.predict_many(val.past)
+        full = eval_metrics(m, s, val.future)
+        sub = val.subset(np.arange(0, len(val), CARD_SUBSET_STRIDE))
+        m, s = pred.predict_many(sub.past)
+        metrics = {
+            "validation": full,
+            f"validation_every_{CARD_SUBSET_STRIDE}th": eval_metrics(m, s, sub.future),
+            "calibration": f"pred_std = q95(|error|)/2 on every {CAL_STRIDE}nd test window",
+        }
+        return metrics, "CNN-LSTM (Kim and Cho 2019 style)"
+
+    return _train(
+        opts,
+        arch_cls=CnnLstmArch,
+        net_cls=CnnLstmNet,
+        loss=cnn_lstm_loss,
+        fit_norm=fit_normalisation,
+        label="training the CNN-LSTM",
+        evaluate=evaluate,
+    )
