@@ -93,8 +93,12 @@ def bare_loop(
     n = round(duration_s * rate_hz)
     late = np.zeros(n)
     # What the loop's thread found out, for the return value below.
-    got: dict[str, Any] = {"priority": rt_priority == 0, "miss_trace": None}
-    got["run_delay_s"] = got["steal_s"] = None
+    got: dict[str, Any] = {
+        "priority": rt_priority == 0,
+        "run_delay_s": None,
+        "steal_s": None,
+        "miss_trace": None,
+    }
     half = 0.5 * dt
 
     def run() -> None:

@@ -75,8 +75,8 @@ def machine_steal_s() -> float | None:
     (the "steal" column of /proc/stat), or None where the kernel does not report it.
 
     Read at the start and the end of a loop, the difference is time the guest's CPUs were meant
-    to run and did not: stalls no thread of the guest caused and no guest setting can remove
-    (docs/runtime.md). 10 ms resolution (USER_HZ).
+    to run and did not. A busier guest can lose more, but no priority or affinity inside it wins
+    the time back (docs/runtime.md). 10 ms resolution (USER_HZ).
     """
     try:
         with open("/proc/stat", "rb") as f:
