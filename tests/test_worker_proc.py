@@ -101,6 +101,66 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
     assert np.abs(sig["qd_d_2"][(sig["t"] > 1.0) & (sig["t"] < 2.5)]).max() > 0.05  # it moved
 
 
+@pytest.mark.usefixtures("ueadl")
+def test_realtime_passive_following_plans_in_a_worker_process(tmp_path: Path) -> None:
+    """Passive following under --realtime refines in a worker process (piqp holds the GIL through
+    a solve), and the tick plays those plans in the refined cycles."""
+    path = run_session(
+        RunOptions(
+            mode="passive",
+            scenario="severe-raise",  # type: ignore[arg-type]
+            duration_s=4.0,
+            realtime=True,
+            sessions_dir=tmp_path / "s",
+            mode_options={"score": "proxy"},
+            # 1 s cycles: the warm-up, one of the original assistance (not refined), then refined lifts
+            overrides={"passive": {"lift_s": 0.5, "lower_s": 0.5, "eval_repetitions": 1}},
+        )
+    )
+    s = readers.read_summary(path)
+    assert s["stopped_by"] == "end of session", s.get("safety_events")
+    m = s["mode_summary"]["passive"]
+    assert m["planner"] == "process"
+    assert m["refinement"]["plans"] >= 200 and m["refinement"]["failed"] == 0  # ~100 plans a second
+    sig = readers.signals_numpy(path, ["t", "q_r_2", "q_d_2"])
+    t, dev = sig["t"], np.abs(sig["q_d_2"] - sig["q_r_2"])
+    assert dev[(t > 0.1) & (t < 1.9)].max() == 0.0  # q_d = q_r while the cycles are not refined
+    assert dev[(t > 2.1) & (t < 3.5)].max() > 1e-4  # then the process's plans drive q_d
+
+
+def test_plan_feed_takes_each_new_plan_once_and_says_when_none_came() -> None:
+    from exoapp.config import AppConfig
+    from exoapp.refine.process import PlanFeed, plan_outbox, write_plan
+    from exoapp.refine.qp import hold_plan
+
+    rc = AppConfig().refinement
+    a_max = np.ones(5)
+    box = Mailbox(plan_outbox(rc.horizon))
+
+    class Proc:  # what PlanFeed reads of a ProcessWorker
+        outbox = box
+        error: str | None = None
+
+    try:
+        feed = PlanFeed(Proc(), hold_plan(0.0, np.zeros(5), a_max, rc))  # type: ignore[arg-type]
+        assert not feed.take(0.0)  # nothing written yet
+        plan = hold_plan(0.05, np.full(5, 0.3), a_max, rc)
+        out = box.begin()
+        write_plan(out, plan)
+        box.end()
+        assert feed.take(0.06)
+        assert feed.plan.t0 == 0.05 and np.array_equal(feed.plan.q, plan.q)
+        assert not feed.take(0.07)  # the same plan is not taken twice
+        feed.check(0.30, "test")  # 0.24 s since the last plan: fine
+        with pytest.raises(ExoappError, match=r"test: the planner process stopped \(no plan for 0.25 s\)"):
+            feed.check(0.32, "test")
+        Proc.error = "RefinementError: QP failed"
+        with pytest.raises(ExoappError, match="QP failed"):
+            feed.check(0.32, "test")
+    finally:
+        box.close()
+
+
 def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:
     weights = Path(__file__).resolve().parents[1] / "weights" / "detector.safetensors"
     if not weights.is_file():

@@ -56,6 +56,7 @@ from exoapp.predict.base import Predictor
 from exoapp.predict.forward import ForwardIntegration
 from exoapp.refine.planner import Refiner, check_range, plan_range
 from exoapp.refine.preemptive import preemptive_tune
+from exoapp.refine.process import PlanFeed, plan_outbox, write_plan
 from exoapp.refine.qp import Plan, hold_plan
 
 OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg", "planner", "inject")
@@ -257,12 +258,8 @@ class MirrorPlanner:
             float(inbox["s0"][0]),
             grad,
         )
-        out["t0"][0] = p.t0
-        out["q"][...] = p.q
-        out["v"][...] = p.v
-        out["u"][...] = p.u
+        write_plan(out, p)
         out["q_r_now"][...] = self.q_r_now
-        out["n"][0] += 1
 
     def final(self) -> dict[str, Any]:
         return self.stats()
@@ -281,11 +278,7 @@ def _mailboxes(n_knots: int) -> tuple[dict[str, tuple[int, ...]], dict[str, tupl
         "t": (1,), "h_t": (HISTORY,), "h_q": (HISTORY, 5), "h_n": (1,), "last_tc": (1,),
         "q_meas": (5,), "s0": (1,), "grad": (5,), "has_score": (1,),
     }  # fmt: skip
-    outbox = {
-        "t0": (1,), "q": (n_knots + 1, 5), "v": (n_knots + 1, 5), "u": (n_knots, 5),
-        "q_r_now": (5,), "n": (1,),
-    }  # fmt: skip
-    return inbox, outbox
+    return inbox, plan_outbox(n_knots, q_r_now=(5,))
 
 
 def _excursion(
@@ -412,16 +405,13 @@ class MirrorMode(Mode):
             f = self.proc.inbox.fields
             self.h_t, self.h_q = f["h_t"], f["h_q"]  # the history lives in the inbox
             self._in = f
-            self._out = self.proc.outbox.empty_like()
-            self._out_seq = -1
-            self._out_n = 0.0
-            self._last_plan_t = 0.0
             self.a_max = np.asarray(cfg.refinement.qdd_max_rad_s2, dtype=float)
-            self.plan: Plan = hold_plan(0.0, q0, self.a_max, cfg.refinement)
+            self.feed: PlanFeed | None = PlanFeed(self.proc, hold_plan(0.0, q0, self.a_max, cfg.refinement))
             self.planner: MirrorPlanner | None = None
             predictor_name = "in worker process"
         else:
             self.proc = None
+            self.feed = None
             self.planner = MirrorPlanner(cfg, popts, q0, ctx.log_event, predictor=self._take_predictor())
             self.h_t = np.full(HISTORY, -math.inf)
             self.h_q = np.zeros((HISTORY, 5))
@@ -469,7 +459,8 @@ class MirrorMode(Mode):
                 self._on_sample(t, t_c, sensors.q_h)
         if self.proc is not None:
             self._exchange(t)
-            self.plan.sample(t, ref.q_d, ref.qd_d, ref.qdd_d)
+            assert self.feed is not None
+            self.feed.plan.sample(t, ref.q_d, ref.qd_d, ref.qdd_d)
         else:
             assert self.planner is not None
             self.planner.refiner.sample(t, ref)
@@ -491,22 +482,12 @@ class MirrorMode(Mode):
             f["grad"][...] = det.grad_tau_e
             f["has_score"][0] = 1.0
         self.proc.inbox.end()  # type: ignore[union-attr]
-        got = self.proc.outbox.read_into(self._out, self._out_seq)  # type: ignore[union-attr]
-        if got is not None:
-            self._out_seq = got
-            o = self._out
-            if o["n"][0] != self._out_n:
-                self._out_n = float(o["n"][0])
-                self.plan = Plan(
-                    float(o["t0"][0]), self.dt_plan, o["q"].copy(), o["v"].copy(), o["u"].copy(),
-                    np.zeros(self.n_knots + 1), self.a_max,
-                )  # fmt: skip
-                self.q_r_now = o["q_r_now"].copy()
-                self._last_plan_t = t
-        if t - self._last_plan_t > 0.25 and self.r_k % 50 == 0:
-            # Past its last knot the plan already brakes; a planner this late is gone: stop.
-            why = self.proc.error or "no plan for 0.25 s"  # type: ignore[union-attr]
-            raise ExoappError(f"mirror: the planner process stopped ({why})")
+        feed = self.feed
+        assert feed is not None
+        if feed.take(t):
+            self.q_r_now = feed.out["q_r_now"].copy()
+        if self.r_k % 50 == 0:
+            feed.check(t, "mirror")  # past its last knot the plan already brakes; this one is gone
 
     def _on_sample(self, t: float, t_c: float, q_h: np.ndarray) -> None:
         qh = self._qh

@@ -42,7 +42,9 @@ distribution takes in what refinement made of each reference; ``reference``, the
 itself, whose cost S(q_r) it is (eq. 34's q_r^(i), and the Appendix's eq. 58, the weighted
 expectation of the sampled q_r); ``measured``, the patient's actual q; docs/passive.md,
 "Choices"), ``stop_when_done`` (end the session once the individualized
-assistance has been measured; default false: train on with it until the session's end).
+assistance has been measured; default false: train on with it until the session's end),
+``planner`` (where the refinement QP runs: ``auto``, the default, a worker process under
+``--realtime`` and inline under ``--fast``; or ``process`` | ``thread``; exoapp.refine.process).
 """
 
 from __future__ import annotations
@@ -63,8 +65,12 @@ from exoapp.promp.individualize import Individualizer, Settings
 from exoapp.promp.model import ProMP, basis, fit_weights
 from exoapp.promp.profile import PatientProfile, ProfileError, check_id, profiles_root
 from exoapp.refine.planner import Refiner
+from exoapp.refine.process import PlanFeed, refine_mailboxes
+from exoapp.refine.qp import hold_plan
+from exoapp.runtime.worker_proc import ProcessWorker
 
-OPTIONS = ("patient", "refine", "seed", "score", "proxy_tau_Nm", "fit", "stop_when_done")
+OPTIONS = ("patient", "refine", "seed", "score", "proxy_tau_Nm", "fit", "stop_when_done", "planner")
+PLANNERS = ("auto", "process", "thread")
 FITS = ("desired", "reference", "measured")
 SCORES = ("auto", "proxy", "none")
 PROXY_TC_S = 0.5  # s, time constant of the proxy score's moving average
@@ -113,6 +119,8 @@ class PassiveMode(Mode):
             x = options["proxy_tau_Nm"]
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not 0 < x <= 100:
                 raise ModeError(f"passive: option proxy_tau_Nm: expected a number in (0, 100], got {x!r}")
+        if options.get("planner", "auto") not in PLANNERS:
+            raise ModeError(f"passive: option planner: expected one of {', '.join(PLANNERS)}")
         if options.get("fit", "desired") not in FITS:
             raise ModeError(f"passive: option fit: expected one of {', '.join(FITS)}")
         if "stop_when_done" in options and not isinstance(options["stop_when_done"], bool):
@@ -259,22 +267,50 @@ class PassiveMode(Mode):
         self.cur = self._next_cycle()
         self.pending: _Cycle | None = None
 
+        # The refinement QP: inline under --fast (a seed gives the same session bit for bit), in a
+        # worker process under --realtime, since piqp holds the GIL through a solve and a planner
+        # thread delays the tick (exoapp.refine.process). The worker thread computes the
+        # reference at the next knots either way.
         self.refiner: Refiner | None = None
+        self.proc: ProcessWorker | None = None
+        self.feed: PlanFeed | None = None
         if self.refine:
-            self.refiner = Refiner(cfg, self.q0, log_event=ctx.log_event)
             self.n_knots = cfg.refinement.horizon
             self.dt_plan = cfg.refinement.period_s
             self._knots = np.zeros((self.n_knots, 5))
-            self._kt = np.zeros(5)
+            how = str(o.get("planner", "auto"))
+            if how == "process" or (how == "auto" and ctx.realtime):
+                from exoapp.config import to_dict
+
+                inbox, outbox = refine_mailboxes(self.n_knots)
+                self.proc = ProcessWorker(
+                    "passive-plan",
+                    "exoapp.refine.process:refine_worker_factory",
+                    {"cfg": to_dict(cfg), "q0": self.q0.tolist()},
+                    inbox,
+                    outbox,
+                    self.dt_plan,
+                    ctx.log_event,
+                )
+                a_max = np.asarray(cfg.refinement.qdd_max_rad_s2, dtype=float)
+                self.feed = PlanFeed(self.proc, hold_plan(0.0, self.q0, a_max, cfg.refinement))
+            else:
+                self.refiner = Refiner(cfg, self.q0, log_event=ctx.log_event)
         ctx.add_worker(Worker("passive-plan", cfg.refinement.period_s, self._work))
         how = f"resumed at {self.ind.phase} k={self.ind.k}" if resumed else "new"
         ctx.log_event(
             "mode.passive",
             f"patient {self.patient or '-'} ({how}), "
-            f"refine {self.refine}, score {self.score_src}, cycle {self.T_cycle:.1f} s",
+            f"refine {self.refine} ({self._planner_kind()}), score {self.score_src}, "
+            f"cycle {self.T_cycle:.1f} s",
             patient=self.patient,
             resumed=resumed,
         )
+
+    def _planner_kind(self) -> str:
+        if self.proc is not None:
+            return "process"
+        return "inline/thread" if self.refiner is not None else "none"
 
     def _check_segments(self, ctx: ModeContext) -> None:
         seg = self.profile.segments_m if self.profile else {}
@@ -328,7 +364,7 @@ class PassiveMode(Mode):
     def _work(self, t: float) -> None:
         if not self.processed and self._tick_in_cycle(t) > self.n_lift:
             self._process_lift()
-        if self.refiner is not None:
+        if self.refine:
             k0 = round(t / self.dt)
             for i in range(self.n_knots):
                 k = k0 + round((i + 1) * self.dt_plan / self.dt)
@@ -342,7 +378,19 @@ class PassiveMode(Mode):
             w = weighting(
                 float(self.detector.score) if self.detector is not None else 0.0, self.cfg.controller
             )
-            self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+            if self.proc is None:
+                assert self.refiner is not None
+                self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+                return
+            f = self.proc.inbox.begin()  # the planner process reads a consistent copy (seqlock)
+            f["t"][0] = t
+            f["knots"][...] = self._knots
+            f["s0"][0] = s0
+            f["has_grad"][0] = 0.0 if grad is None else 1.0
+            if grad is not None:
+                f["grad"][...] = grad
+            f["w"][0] = w
+            self.proc.inbox.end()
 
     def _tick_in_cycle(self, t: float) -> int:
         return round(t / self.dt) - max(self.cycle_index, 0) * self.n_cycle
@@ -469,8 +517,15 @@ class PassiveMode(Mode):
             self.score = float(d @ d)
             self._g[J] = 2.0 * d / self.tau_ref
             self.grad = self._g
+        feed = self.feed
+        if feed is not None:
+            feed.take(t)
+            if k % 50 == 0:
+                feed.check(t, "passive")  # the loop stops the robot safely
         if cyc.refine and self.refiner is not None:
             self.refiner.sample(t, ref)
+        elif cyc.refine and feed is not None:
+            feed.plan.sample(t, ref.q_d, ref.qd_d, ref.qdd_d)
         else:
             ref.q_d[:] = ref.q_r
         if i <= self.n_lift:
@@ -494,6 +549,9 @@ class PassiveMode(Mode):
         return out
 
     def exit(self) -> dict[str, Any]:
+        refinement = self.proc.close() if self.proc is not None else None
+        if self.refiner is not None:
+            refinement = self.refiner.summary()
         base, final = self._figures("baseline"), self._figures("final")
         norm = None
         if base and final:
@@ -504,6 +562,8 @@ class PassiveMode(Mode):
             "score_source": self.score_src,
             "score_scale": self.c_score,
             "fit": self.fit_to,
+            "planner": self._planner_kind(),
+            "refinement": refinement,
             "stop_requested": self.stop_reason,
             "cycle_s": self.T_cycle,
             "repetitions": self.repetitions,
