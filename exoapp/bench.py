@@ -266,6 +266,7 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
             "safety_flags",
             "label_anomaly",
             "tick_s",
+            "ctrl_s",
         ):
             rec.set(name, 0.0)
         if ring.free() == 0:
@@ -471,7 +472,8 @@ def run_bench(
         late = {"p50": loop["late_p50_s"], "p99": loop["late_p99_s"], "max": loop["late_max_s"]}
         from exoapp.sessions.readers import signals_numpy
 
-        late_all = signals_numpy(session_dir, ["late_s"])["late_s"]
+        got = signals_numpy(session_dir, ["late_s", "ctrl_s"])
+        late_all = got["late_s"]
         late["p99_9"] = float(np.percentile(late_all, 99.9))
         out["loop"] = {
             "exoapp": {
@@ -483,6 +485,9 @@ def run_bench(
                 "miss_trace": summary.get("miss_trace"),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
+                # controller + safety + dynamics as the loop ran them, beside the models (the
+                # components below time them alone, warm, in this process)
+                "ctrl_us": _pct(got["ctrl_s"], 1e6),
                 "mode": mode,
                 "scenario": work["scenario"],
                 "models": work["models"],
@@ -578,6 +583,9 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
         "late_p99_ratio_max_2": t(loop["late_p99_ratio"], 2.0),
         "missed_beyond_bare_0": t(float(loop["missed_beyond_bare"]), 0.0),
         "controller_safety_dynamics_p99_us_max_150": t(c["controller_safety_dynamics"]["p99_us"], 150.0),
+        "controller_safety_dynamics_in_loop_p99_us_max_150": t(
+            (loop["exoapp"].get("ctrl_us") or {}).get("p99"), 150.0
+        ),
         "refinement_qp_p99_us_max_1000": t(c["refinement_qp"]["p99_us"], 1000.0),
         "predictor_p99_us_max_10000": t(c["predictor_32_samples"]["p99_us"], 10000.0),
         "detector_p99_us_max_10000": t(c["detector_score"]["p99_us"], 10000.0),
@@ -667,6 +675,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
                 f"  {name}: {tr['cpu_bound']} of {tr['misses']} misses waited at least half their "
                 "lateness for a CPU (the rest: blocked or the machine stalled)"
             )
+    cu = r["loop"]["exoapp"].get("ctrl_us")
+    if cu:
+        lines.append(
+            f"  exoapp: controller + safety + dynamics inside its ticks: p50 {cu['p50']:.1f} us, "
+            f"p99 {cu['p99']:.1f} us, p99.9 {cu['p99_9']:.1f} us, max {cu['max']:.1f} us"
+        )
     lines.append("")
     lines.append("component                          p50 us   p99 us  (p99 of the thread's CPU time)")
     for k, v in r["components"].items():

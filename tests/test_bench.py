@@ -36,6 +36,7 @@ TARGETS = (
     "late_p99_ratio_max_2",
     "missed_beyond_bare_0",
     "controller_safety_dynamics_p99_us_max_150",
+    "controller_safety_dynamics_in_loop_p99_us_max_150",
     "refinement_qp_p99_us_max_1000",
     "predictor_p99_us_max_10000",
     "detector_p99_us_max_10000",
@@ -95,6 +96,10 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     ex = r["loop"]["exoapp"]
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
+    # controller + safety + dynamics as the loop ran them: inside the tick, and the in-loop target
+    cu = ex["ctrl_us"]
+    assert all(_number(cu[k]) for k in ("p50", "p99", "p99_9", "max")) and 0 < cu["p50"] <= cu["p99"]
+    assert r["targets"]["controller_safety_dynamics_in_loop_p99_us_max_150"]["value"] == cu["p99"]
     assert _number(r["loop"]["late_p99_ratio"])
     # 2. component costs
     for k in COMPONENTS:

@@ -68,7 +68,11 @@ def test_hold_10s_fast_writes_10000_rows_and_every_file(hold_session: Path) -> N
     s = readers.read_summary(hold_session)
     assert s["ticks"] == 10_000 and s["duration_s"] == pytest.approx(10.0)
     assert s["mode"] == "hold" and s["backend"] == "sim" and s["seed"] == 0
-    assert set(s["loop"]) >= {"late_p50_s", "late_p99_s", "late_max_s", "missed"}
+    assert set(s["loop"]) >= {"late_p50_s", "late_p99_s", "late_max_s", "missed", "ctrl_p99_s"}
+    # The controller and safety time is measured inside each tick: positive, and part of tick_s.
+    sig = readers.signals_numpy(hold_session, ["tick_s", "ctrl_s"])
+    assert np.all(sig["ctrl_s"] > 0.0) and np.all(sig["ctrl_s"] < sig["tick_s"])
+    assert 0.0 < s["loop"]["ctrl_p50_s"] <= s["loop"]["ctrl_p99_s"] <= s["loop"]["ctrl_max_s"]
     assert len(s["tracking_rmse_deg"]) == 5 and len(s["rom_violation_max_deg"]) == 5
     assert isinstance(s["safety_events"], list)
     # Holding still with no patient pushing: the pose is kept to a small fraction of a degree.

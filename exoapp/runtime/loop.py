@@ -37,6 +37,7 @@ _I_T, _I_TICK, _I_LABEL = SLICES["t"].start, SLICES["tick"].start, SLICES["label
 _I_SCORE, _I_W, _I_LATE = SLICES["anomaly_score"].start, SLICES["w"].start, SLICES["late_s"].start
 _I_OVERRUN, _I_STATE = SLICES["overrun"].start, SLICES["safety_state"].start
 _I_FLAGS, _I_TICK_S = SLICES["safety_flags"].start, SLICES["tick_s"].start
+_I_CTRL_S = SLICES["ctrl_s"].start
 _TORQUE = DriveMode.TORQUE
 _OFF = DriveMode.OFF
 _ESTOPPED = State.ESTOPPED
@@ -220,10 +221,12 @@ class ControlLoop:
                     self.safety.request_stop(f"mode step failed: {type(e).__name__}: {e}", Flag.MODE_FAULT)
                 if detector is not None:
                     ref.anomaly_score = detector.score  # detector: s drives w(s), eq. (40)
+                c0 = perf()
                 u = self.ctrl.step(
                     s.q, s.qd, s.thetad, s.tau_e, ref.q_d, ref.qd_d, ref.qdd_d, ref.anomaly_score
                 )
                 cmd = self.safety.apply(t, s, u)
+                row[_I_CTRL_S] = perf() - c0  # in place, inside the tick (exoapp bench reports it)
                 # ---- record what this tick saw, before write() refreshes the sensors in place
                 row[_I_T] = wake - t0 if realtime else t
                 row[_I_TICK] = k

@@ -37,6 +37,7 @@ GROUPS: tuple[tuple[str, int, int], ...] = (
     ("w", 1, 0),  # -, impedance weighting w(s), eq. (40)
     ("late_s", 1, 0),  # s, wake-up lateness against the absolute deadline
     ("tick_s", 1, 0),  # s, time spent inside the tick (wall clock)
+    ("ctrl_s", 1, 0),  # s, of which in the controller and the safety layer (dynamics included)
     ("overrun", 1, 0),  # bool, the tick was late by more than half a period
     ("safety_state", 1, 0),  # 0 ok, 1 clamped, 2 stopping, 3 stopped
     ("safety_flags", 1, 0),  # bitmask of exoapp.control.safety.Flag active this tick

@@ -117,6 +117,7 @@ _SCALAR_ENTITIES = {
     "label_anomaly": "/anomaly/label",
     "late_s": "/loop/late_s",
     "tick_s": "/loop/tick_s",
+    "ctrl_s": "/loop/ctrl_s",
     "overrun": "/loop/overrun",
     "safety_state": "/safety/state",
     "safety_flags": "/safety/flags",
@@ -331,7 +332,7 @@ def default_blueprint(root_frame: str) -> rrb.Blueprint:
                 rrb.TimeSeriesView(
                     origin="/loop",
                     name="loop lateness (s)",
-                    contents=["/loop/late_s", "/loop/tick_s"],
+                    contents=["/loop/late_s", "/loop/tick_s", "/loop/ctrl_s"],
                 ),
                 row_shares=[3, 1, 1],
             ),

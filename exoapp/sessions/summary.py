@@ -143,6 +143,7 @@ class SummaryAccumulator:
         self._score_n = 0
         self._late = LogHistogram()
         self._tick_s = LogHistogram()
+        self._ctrl_s = LogHistogram()
         self.events = 0
         self.events_by_kind: dict[str, int] = {}
         self.safety_events: list[dict[str, Any]] = []
@@ -200,6 +201,7 @@ class SummaryAccumulator:
         self.label_anomaly_ticks += int(np.count_nonzero(_col(rows, "label_anomaly")))
         self._late.add(_col(rows, "late_s"))
         self._tick_s.add(_col(rows, "tick_s"))
+        self._ctrl_s.add(_col(rows, "ctrl_s"))
 
     def add_event(self, event: dict[str, Any]) -> None:
         """Count an event; keep the safety ones (kind ``safety.*``) for the summary."""
@@ -251,6 +253,9 @@ class SummaryAccumulator:
                 "tick_p50_s": pct(tick_s, 50),
                 "tick_p99_s": pct(tick_s, 99),
                 "tick_max_s": top(tick_s),
+                "ctrl_p50_s": pct(self._ctrl_s, 50),
+                "ctrl_p99_s": pct(self._ctrl_s, 99),
+                "ctrl_max_s": top(self._ctrl_s),
             },
             "tracking_rmse_deg": rms(self._err_sq, self._err_n, 180.0 / math.pi),
             "rom_violation_max_deg": rom,
