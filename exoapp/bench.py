@@ -724,5 +724,5 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             and val is not None
         ):
             was = f"   (last run {prev['targets'][k]['value']:.3g})"
-        lines.append(f"  {k:<44} {('n/a' if val is None else f'{val:.3g}'):>10}  {met}{was}")
+        lines.append(f"  {k:<50} {('n/a' if val is None else f'{val:.3g}'):>8}  {met}{was}")
     return "\n".join(lines) + "\n"
