@@ -214,7 +214,8 @@ def bench(
 def doctor(
     sessions: Annotated[Path, typer.Option(help="the sessions folder to check")] = Path("sessions"),
 ) -> None:
-    """Check this machine: libraries, weights, robot model, dataset, disk, real-time priority, CAN."""
+    """Check this machine: libraries, weights, robot model, dataset, disk, real-time priority, kernel
+    preemption, the hypervisor's share of the CPUs, CAN."""
     from exoapp.doctor import FAIL, OK, run
 
     root = Path(__file__).resolve().parents[1]

@@ -1,12 +1,16 @@
 """``exoapp doctor``: is this machine ready to run sessions? Each check says what is wrong and how
 to fix it; nothing is changed. Checks: Python and the libraries, the shipped weights (loaded the
 way a session loads them), the generated URDF in both pinocchio and PyBullet, the UE-ADL dataset,
-the sessions folder, real-time scheduling, and the CAN interfaces python-can offers."""
+the sessions folder, real-time scheduling, the kernel's preemption model and the hypervisor's
+share of the CPUs (what bounds the control loop's deadlines on a virtual machine), and the CAN
+interfaces python-can offers."""
 
 from __future__ import annotations
 
 import importlib
 import os
+import re
+import subprocess
 import sys
 import tempfile
 from collections.abc import Callable
@@ -147,6 +151,92 @@ def _realtime() -> Check:
         return Check("real-time priority", WARN, f"SCHED_FIFO refused ({e})", fix)
 
 
+# The kernel's preemption models, as Linux names them, and whether each preempts kernel code: with
+# "none" or "voluntary" a SCHED_FIFO control thread that wakes on a CPU where another process is
+# inside a system call waits until that call yields (docs/runtime.md, "Missed deadlines").
+PREEMPTS_KERNEL = {"rt": True, "full": True, "lazy": True, "voluntary": False, "none": False}
+
+
+def preempt_model(
+    version: str, *, realtime: str | None = None, debugfs: str | None = None, log: str | None = None
+) -> str | None:
+    """The preemption model from what the kernel says of itself: ``/sys/kernel/realtime``
+    (``realtime``), the debugfs choice list such as "none voluntary (full) lazy" (``debugfs``),
+    the boot log's "Dynamic Preempt: none" (``log``) and ``uname -v`` (``version``). None when
+    a PREEMPT_DYNAMIC kernel does not say which model it runs."""
+    if (realtime or "").strip() == "1" or "PREEMPT_RT" in version:
+        return "rt"
+    if debugfs and (m := re.search(r"\((\w+)\)", debugfs)):
+        return m.group(1)
+    if log and (m := re.search(r"Dynamic Preempt: (\w+)", log)):
+        return m.group(1)
+    if "PREEMPT_DYNAMIC" in version:
+        return None
+    if re.search(r"\bPREEMPT\b", version):
+        return "full"
+    return "none"  # built without preemption (or with voluntary preemption only)
+
+
+def _read(path: str) -> str | None:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def _boot_log() -> str | None:
+    try:  # dmesg may be restricted (kernel.dmesg_restrict): then the model stays unknown
+        out = subprocess.run(["dmesg"], capture_output=True, text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def _preemption() -> Check:
+    version = os.uname().version
+    model = preempt_model(
+        version,
+        realtime=_read("/sys/kernel/realtime"),
+        debugfs=_read("/sys/kernel/debug/sched/preempt"),
+        log=None if "PREEMPT_DYNAMIC" not in version else _boot_log(),
+    )
+    fix = (
+        "for sessions with patients, boot with preempt=full (a PREEMPT_DYNAMIC kernel) "
+        "or run a PREEMPT_RT kernel (docs/runtime.md)"
+    )
+    if model is None:
+        return Check("kernel preemption", WARN, f"PREEMPT_DYNAMIC, model not readable ({version})", fix)
+    if PREEMPTS_KERNEL.get(model, False):
+        return Check("kernel preemption", OK, f"{model}: kernel code is preempted for the control thread")
+    detail = f"{model}: kernel code is not preempted; the control thread can wait for others' system calls"
+    return Check("kernel preemption", WARN, detail, fix)
+
+
+def steal_share(steal_s: float | None, uptime_s: float, n_cpus: int) -> float | None:
+    """The hypervisor's share of this machine's CPU time since boot (0..1), None if unknown."""
+    if steal_s is None or uptime_s <= 0 or n_cpus <= 0:
+        return None
+    return steal_s / (uptime_s * n_cpus)
+
+
+def _hypervisor() -> Check:
+    from exoapp.runtime.clock import machine_steal_s
+
+    up = _read("/proc/uptime")
+    share = steal_share(machine_steal_s(), float(up.split()[0]) if up else 0.0, os.cpu_count() or 0)
+    if share is None:
+        return Check("hypervisor", OK, "no steal time reported (not a virtual machine, or not counted)")
+    if share == 0.0:
+        return Check("hypervisor", OK, "no CPU time taken by a hypervisor since boot")
+    detail = (
+        f"a virtual machine: the hypervisor took {share:.2%} of the CPU time since boot; "
+        "time it takes stalls the control loop, and no setting inside the machine wins it back"
+    )
+    fix = "run sessions with patients on a dedicated machine; exoapp bench reports the steal per run"
+    return Check("hypervisor", WARN, detail, fix)
+
+
 def _can() -> Check:
     try:
         import can
@@ -180,4 +270,5 @@ def _can() -> Check:
 
 
 def run(root: Path, sessions: Path) -> list[Check]:
-    return [*_versions(), *_weights(root), _urdf(), _dataset(), _sessions(sessions), _realtime(), _can()]
+    machine = [_sessions(sessions), _realtime(), _preemption(), _hypervisor(), _can()]
+    return [*_versions(), *_weights(root), _urdf(), _dataset(), *machine]

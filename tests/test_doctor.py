@@ -8,7 +8,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from exoapp.cli import app
-from exoapp.doctor import FAIL, OK, run
+from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, preempt_model, run, steal_share
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,3 +30,31 @@ def test_a_corrupt_weights_file_is_a_failure_with_a_fix(tmp_path: Path) -> None:
     assert bad.status == FAIL and bad.fix
     assert checks["URDF"].status == OK
     assert {p.name: p.read_bytes() for p in (tmp_path / "weights").iterdir()} == before  # untouched
+
+
+def test_the_preemption_model_is_read_from_what_the_kernel_says() -> None:
+    dyn = "#1 SMP PREEMPT_DYNAMIC Thu Jan 1 00:00:00 UTC 2026"
+    assert preempt_model("#1 SMP PREEMPT_RT Thu Jan 1", realtime=None) == "rt"
+    assert preempt_model(dyn, realtime="1\n") == "rt"
+    assert preempt_model(dyn, debugfs="none voluntary (full) lazy\n") == "full"
+    assert preempt_model(dyn, log="[    0.135952] Dynamic Preempt: none\n") == "none"
+    assert preempt_model(dyn, log="nothing about it") is None  # dynamic, and it does not say
+    assert preempt_model("#1 SMP PREEMPT Thu Jan 1") == "full"
+    assert preempt_model("#1 SMP Thu Jan 1") == "none"
+    # the debugfs choice wins over the boot log (the model can be changed after boot)
+    assert preempt_model(dyn, debugfs="none (voluntary) full", log="Dynamic Preempt: full") == "voluntary"
+    assert not PREEMPTS_KERNEL["none"] and PREEMPTS_KERNEL["full"] and PREEMPTS_KERNEL["rt"]
+
+
+def test_the_hypervisors_share_is_steal_over_all_cpu_time() -> None:
+    assert steal_share(10.0, 1000.0, 2) == 0.005
+    assert steal_share(0.0, 1000.0, 2) == 0.0
+    assert steal_share(None, 1000.0, 2) is None
+    assert steal_share(1.0, 0.0, 2) is None
+
+
+def test_doctor_reports_the_kernel_and_the_hypervisor(tmp_path: Path) -> None:
+    checks = {c.name: c for c in run(ROOT, tmp_path / "s")}
+    for name in ("kernel preemption", "hypervisor"):
+        assert checks[name].status in (OK, WARN) and checks[name].detail
+        assert checks[name].status == OK or checks[name].fix  # a warning says what to do
