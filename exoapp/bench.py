@@ -438,6 +438,7 @@ def run_bench(
     mode: str = "mirror",
     progress: Callable[[str], None] | None = None,
     trace_cpu_wait: bool = False,
+    fast_s: float = 20.0,
 ) -> dict[str, Any]:
     say = progress or (lambda msg: None)
     work = workload(mode)
@@ -512,12 +513,13 @@ def run_bench(
         say("component costs")
         out["components"] = component_costs()
         say("--fast real-time factor")
-        fast, _ = session_run("hold", 20.0, False, root / "fast")
+        fast, _ = session_run("hold", fast_s, False, root / "fast")
         with_models = None
         if mode == "mirror":
-            fast_m, _ = session_run(mode, 20.0, False, root / "fast-models", work=work)
+            fast_m, _ = session_run(mode, fast_s, False, root / "fast-models", work=work)
             with_models = fast_m["realtime_factor"]
         out["fast"] = {
+            "session_s": fast_s,  # simulated seconds of each --fast session
             "realtime_factor_without_models": fast["realtime_factor"],
             "without_models": "hold",
             "steal_s_without_models": fast.get("machine_steal_s"),  # over its wall time
@@ -694,7 +696,8 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     st = f.get("steal_s_without_models")
     stolen = "" if st is None else f" (the hypervisor took {st * 1e3:.0f} ms of CPU meanwhile)"
     rtf = f["realtime_factor_without_models"]
-    lines.append(f"--fast real-time factor (hold, no models): {rtf:.1f}x{stolen}")
+    secs = f" over {f['session_s']:g} s" if f.get("session_s") is not None else ""
+    lines.append(f"--fast real-time factor (hold, no models{secs}): {rtf:.1f}x{stolen}")
     if f.get("realtime_factor_with_models") is not None:
         lines.append(
             f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"

@@ -184,6 +184,9 @@ def bench(
     as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False,
     duration: Annotated[float, typer.Option(help="seconds of realtime control loop (and bare loop)")] = 60.0,
     memory_duration: Annotated[float, typer.Option(help="seconds of the --fast memory session")] = 600.0,
+    fast_duration: Annotated[
+        float, typer.Option(help="simulated seconds of each --fast real-time-factor session")
+    ] = 20.0,
     mode: Annotated[
         str, typer.Option(help="mode of the control-loop measurement (mirror: with the models)")
     ] = "mirror",
@@ -205,7 +208,9 @@ def bench(
     def say(msg: str) -> None:
         typer.echo(f"bench: {msg}", err=True)
 
-    result = run_bench(duration, memory_duration, mode, progress=say, trace_cpu_wait=trace_cpu_wait)
+    result = run_bench(
+        duration, memory_duration, mode, progress=say, trace_cpu_wait=trace_cpu_wait, fast_s=fast_duration
+    )
     prev = append_history(result, history)
     typer.echo(json.dumps(result, indent=2) if as_json else table(result, prev), nl=not as_json)
 

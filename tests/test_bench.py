@@ -67,10 +67,8 @@ def test_miss_episodes_groups_a_stall_and_times_the_gaps() -> None:
 
 def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  # mirror-ueadl: a UE-ADL trial
     history = tmp_path / "history.jsonl"
-    res = CliRunner().invoke(
-        app,
-        ["bench", "--json", "--duration", "2", "--memory-duration", "3", "--history", str(history)],
-    )
+    args = ["--json", "--duration", "2", "--memory-duration", "3", "--fast-duration", "3"]
+    res = CliRunner().invoke(app, ["bench", *args, "--history", str(history)])
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
     # which code was measured (a git checkout names its commit)
@@ -106,7 +104,7 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
         assert _number(r["components"][k]["p50_us"]) and _number(r["components"][k]["p99_us"]), k
         assert r["components"][k]["p50_us"] <= r["components"][k]["p99_us"], k
     # 3. simulation speed, with and without the models
-    assert _number(r["fast"]["realtime_factor_without_models"])
+    assert r["fast"]["session_s"] == 3.0 and _number(r["fast"]["realtime_factor_without_models"])
     assert not STEAL_REPORTED or r["fast"]["steal_s_without_models"] >= 0.0
     assert _number(r["fast"]["realtime_factor_with_models"])
     # 4. CAN: the load per bus and the round trip per device
