@@ -3,8 +3,10 @@ mirroring planner running in one under --realtime."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,6 +15,29 @@ from exoapp.errors import ExoappError
 from exoapp.runtime.session import RunOptions, run_session
 from exoapp.runtime.worker_proc import Mailbox, ProcessWorker
 from exoapp.sessions import readers
+
+# The two safety rules a stalled host can trip in a realtime session that is otherwise right: the
+# control thread late 20 ticks in a row (loop.overrun_burst), and a planner process that sent no
+# plan for 0.25 s (PlanFeed). On this project's VMs a vCPU can stop for that long (a clean-clone
+# run on a host a third as fast as usual tripped each once); the session then stops the robot
+# safely, as it should. Such a stop is rerun, up to REALTIME_TRIES sessions; any other stop, or
+# the same stop every time, fails the test.
+HOST_TIMING_STOPS = ("deadlines in a row", "no plan for")
+REALTIME_TRIES = 3
+
+
+def run_realtime(opts: RunOptions) -> tuple[Path, dict[str, Any]]:
+    """Run a realtime session; rerun it while it stopped on a host-timing rule (above)."""
+    why: list[str] = []
+    for i in range(REALTIME_TRIES):
+        o = dataclasses.replace(opts, sessions_dir=Path(opts.sessions_dir) / f"try{i}")
+        path = run_session(o)
+        s = readers.read_summary(path)
+        if not any(m in (s.get("stopped_by") or "") for m in HOST_TIMING_STOPS):
+            break
+        why.append(s["stopped_by"])
+    s["host_timing_retries"] = why  # shown by a failing assert beside the safety events
+    return path, s
 
 
 def test_a_read_during_a_write_is_dropped_not_torn() -> None:
@@ -80,7 +105,7 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
         "centre_deg = [-20.0, 40.0, 0.0, 50.0, 0.0]\namplitude_deg = [0.0, 15.0, 0.0, 15.0, 0.0]\n"
         "period_s = [8.0, 4.0, 8.0, 4.0, 8.0]\nramp_s = 0.5\n"
     )
-    path = run_session(
+    path, s = run_realtime(
         RunOptions(
             mode="mirror",
             scenario=sc,
@@ -90,8 +115,7 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
             mode_options={"predictor": "forward"},
         )
     )
-    s = readers.read_summary(path)
-    assert s["stopped_by"] == "end of session", s.get("safety_events")
+    assert s["stopped_by"] == "end of session", (s.get("safety_events"), s["host_timing_retries"])
     m = s["mode_summary"]["mirror"]
     assert m["planner"] == "process"
     assert m["refinement"]["plans"] >= 200 and m["refinement"]["failed"] == 0  # ~100 plans a second
@@ -105,7 +129,7 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
 def test_realtime_passive_following_plans_in_a_worker_process(tmp_path: Path) -> None:
     """Passive following under --realtime refines in a worker process (piqp holds the GIL through
     a solve), and the tick plays those plans in the refined cycles."""
-    path = run_session(
+    path, s = run_realtime(
         RunOptions(
             mode="passive",
             scenario="severe-raise",  # type: ignore[arg-type]
@@ -117,8 +141,7 @@ def test_realtime_passive_following_plans_in_a_worker_process(tmp_path: Path) ->
             overrides={"passive": {"lift_s": 0.5, "lower_s": 0.5, "eval_repetitions": 1}},
         )
     )
-    s = readers.read_summary(path)
-    assert s["stopped_by"] == "end of session", s.get("safety_events")
+    assert s["stopped_by"] == "end of session", (s.get("safety_events"), s["host_timing_retries"])
     m = s["mode_summary"]["passive"]
     assert m["planner"] == "process"
     assert m["refinement"]["plans"] >= 200 and m["refinement"]["failed"] == 0  # ~100 plans a second
@@ -165,7 +188,7 @@ def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:
     weights = Path(__file__).resolve().parents[1] / "weights" / "detector.safetensors"
     if not weights.is_file():
         pytest.skip("no detector weights shipped")
-    path = run_session(
+    path, s = run_realtime(
         RunOptions(
             mode="hold",
             scenario="tremor",  # type: ignore[arg-type]
@@ -175,8 +198,7 @@ def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:
             overrides={"detector": {"enabled": True, "weights": str(weights)}},
         )
     )
-    s = readers.read_summary(path)
-    assert s["stopped_by"] == "end of session", s.get("safety_events")
+    assert s["stopped_by"] == "end of session", (s.get("safety_events"), s["host_timing_retries"])
     sig = readers.signals_numpy(path, ["t", "anomaly_score", "w"])
     late = sig["t"] > 1.0
     assert np.count_nonzero(np.diff(sig["anomaly_score"][late])) >= 20  # fresh scores keep arriving
