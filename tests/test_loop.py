@@ -217,3 +217,31 @@ def test_an_estop_latched_after_apply_stops_that_ticks_command() -> None:
     u = rows[:, [COLUMNS.index(f"u_{i}") for i in range(1, 6)]]
     assert state[300] == int(State.ESTOPPED) and np.all(state[:300] != int(State.ESTOPPED))
     assert np.abs(u[state == int(State.ESTOPPED)]).max() == 0.0
+
+
+def test_an_estop_latched_after_the_tick_read_the_state_still_reaches_the_backend() -> None:
+    """The operator's second Ctrl-C may latch the e-stop after a tick read the safety state (here:
+    during its write). The loop must not end on that tick without telling the backend: one more
+    tick sends the e-stop and records it (seen in a clean-clone run on a slow host, where the
+    session ended with the state STOPPING and the backend's e-stop unsent)."""
+    loop, be, ring, _ = _loop({}, duration=1.0)
+    sent: list[tuple[object, float]] = []
+    estops: list[int] = []
+    be.estop = lambda: estops.append(len(sent))  # type: ignore[method-assign]
+    safety = loop.safety
+
+    def write_then_estop(cmd):  # type: ignore[no-untyped-def]
+        sent.append((cmd.mode, float(np.abs(cmd.u).max())))
+        if len(sent) == 301:  # as if latched from another thread while tick 300 writes
+            safety.estop("second Ctrl-C")
+
+    be.write = write_then_estop  # type: ignore[method-assign]
+    loop.run(1.0)
+    rows = ring.drain()
+    from exoapp.backends.base import DriveMode
+
+    assert len(sent) == 302 and sent[301] == (DriveMode.OFF, 0.0)  # one more tick, torque off
+    assert estops == [301]  # the backend is told, before that tick's write
+    state = rows[:, COLUMNS.index("safety_state")]
+    assert len(rows) == 302 and state[-1] == int(State.ESTOPPED)
+    assert np.all(state[:301] != int(State.ESTOPPED))

@@ -275,8 +275,11 @@ class ControlLoop:
                 ring.push(row)
                 k += 1
                 # A planned end ticks on (drives released) to the full duration; an early stop
-                # (safety, Ctrl-C, SIGTERM) ends the session as soon as the arm is down.
-                if self.safety.done and k < n_stop:
+                # (safety, Ctrl-C, SIGTERM) ends the session as soon as the arm is down. An
+                # e-stop that another thread latched after this tick read the state gets one
+                # more tick: it sends the e-stop to the backend and records the state.
+                late_estop = state is not _ESTOPPED and safety.state is _ESTOPPED
+                if self.safety.done and k < n_stop and not late_estop:
                     break
         finally:
             self.stop_event.set()
@@ -289,8 +292,13 @@ class ControlLoop:
             self.stats.ticks = k
             self.stats.stopped_by = self.safety.stop_reason
             try:
-                self.backend.disable()
+                if self.safety.state is _ESTOPPED and not self._estop_sent:
+                    self._estop_sent = True  # latched after the last tick (or the loop failed)
+                    self.backend.estop()
             finally:
-                for th in self._threads:
-                    th.join(timeout=1.0)
+                try:
+                    self.backend.disable()  # whatever estop() did
+                finally:
+                    for th in self._threads:
+                        th.join(timeout=1.0)
         return self.stats
