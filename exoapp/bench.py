@@ -696,8 +696,7 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     st = f.get("steal_s_without_models")
     stolen = "" if st is None else f" (the hypervisor took {st * 1e3:.0f} ms of CPU meanwhile)"
     rtf = f["realtime_factor_without_models"]
-    secs = f" over {f['session_s']:g} s" if f.get("session_s") is not None else ""
-    lines.append(f"--fast real-time factor (hold, no models{secs}): {rtf:.1f}x{stolen}")
+    lines.append(f"--fast real-time factor (hold, no models, {f['session_s']:g} s): {rtf:.1f}x{stolen}")
     if f.get("realtime_factor_with_models") is not None:
         lines.append(
             f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from typer.testing import CliRunner
 
-from exoapp.bench import miss_episodes
+from exoapp.bench import miss_episodes, table
 from exoapp.cli import app
 from exoapp.runtime.clock import MissTrace, _steal_ticks, machine_steal_s
 
@@ -119,6 +119,9 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert r["targets"]["report_10min_build_s_max_10"]["met"] is None
     lines = history.read_text(encoding="utf-8").splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["targets"] == r["targets"]
+    # the readable table of the same result (what `exoapp bench` prints without --json)
+    text = table(r, None)
+    assert "--fast real-time factor (hold, no models, 3 s)" in text
 
 
 def test_bare_loop_traces_its_misses_when_asked() -> None:

@@ -149,6 +149,12 @@ class ControlLoop:
 
         self.safety.request_stop(f"worker {w.name} failed: {msg}", Flag.MODE_FAULT)
 
+    def _send_estop(self) -> None:
+        """Drives off at the backend too, latched; once per session."""
+        if not self._estop_sent:
+            self.backend.estop()
+            self._estop_sent = True
+
     def _set_priority(self, prio: int) -> None:
         """SCHED_FIFO for this thread only (Linux applies sched_setscheduler(0) to the caller)."""
         try:
@@ -240,9 +246,7 @@ class ControlLoop:
                     if cmd.mode is not _OFF:
                         cmd.u[:] = 0.0
                         cmd.mode = _OFF
-                    if not self._estop_sent:
-                        self.backend.estop()  # drives off at the backend too, latched
-                        self._estop_sent = True
+                    self._send_estop()
                 self.backend.write(cmd)
                 rec.record_command(ref, self.ctrl.z, cmd.u if cmd.mode == _TORQUE else 0.0)
                 row[_I_SCORE] = ref.anomaly_score
@@ -278,8 +282,7 @@ class ControlLoop:
                 # (safety, Ctrl-C, SIGTERM) ends the session as soon as the arm is down. An
                 # e-stop that another thread latched after this tick read the state gets one
                 # more tick: it sends the e-stop to the backend and records the state.
-                late_estop = state is not _ESTOPPED and safety.state is _ESTOPPED
-                if self.safety.done and k < n_stop and not late_estop:
+                if k < n_stop and safety.done and (state is _ESTOPPED or safety.state is not _ESTOPPED):
                     break
         finally:
             self.stop_event.set()
@@ -292,9 +295,8 @@ class ControlLoop:
             self.stats.ticks = k
             self.stats.stopped_by = self.safety.stop_reason
             try:
-                if self.safety.state is _ESTOPPED and not self._estop_sent:
-                    self._estop_sent = True  # latched after the last tick (or the loop failed)
-                    self.backend.estop()
+                if self.safety.state is _ESTOPPED:
+                    self._send_estop()  # latched after the last tick (or the loop failed)
             finally:
                 try:
                     self.backend.disable()  # whatever estop() did
