@@ -15,7 +15,12 @@ from exoapp.errors import DataError, ExoappError  # noqa: E402
 from exoapp.eval.predictor import metrics  # noqa: E402
 from exoapp.predict import ForwardIntegration, IntentionPredictor, Predictor  # noqa: E402
 from exoapp.predict.cnn_lstm import CnnLstmArch, CnnLstmNet, CnnLstmPredictor  # noqa: E402
-from exoapp.predict.diffusion import DiffusionArch, DiffusionNet, ddim_timesteps  # noqa: E402
+from exoapp.predict.diffusion import (  # noqa: E402
+    DiffusionArch,
+    DiffusionNet,
+    InferenceDenoiser,
+    ddim_timesteps,
+)
 from exoapp.predict.windows import (  # noqa: E402
     TASKS,
     Recording,
@@ -143,6 +148,40 @@ def test_diffusion_is_reproducible_with_a_seed() -> None:
     assert not np.array_equal(ma, mc)
     a.reseed()
     np.testing.assert_array_equal(a.predict(_past())[0], ma)
+
+
+@pytest.mark.parametrize("arch", [DiffusionArch(), DiffusionArch(d_model=16, n_layers=3, n_heads=2, ffn=24)])
+def test_inference_denoiser_matches_the_module(arch: DiffusionArch) -> None:
+    """Sampling's denoiser is the trained module's transformer, operation for operation: on random
+    weights (the layer norms' too) and inputs of several batch sizes, and after the weights change
+    in place, as an optimizer step changes them."""
+    torch.manual_seed(1)
+    net = DiffusionNet(arch).eval()
+    with torch.no_grad():
+        for prm in net.parameters():
+            prm.add_(torch.randn_like(prm) * 0.3)
+    fast = InferenceDenoiser(net)
+    with torch.inference_mode():
+        for B in (1, 32, 96):
+            x, cond = torch.randn(B, arch.horizon, 5), torch.randn(B, arch.d_model)
+            want = net.denoise(x, cond)
+            assert want.abs().max() > 0.1  # not a trivially small output
+            torch.testing.assert_close(fast(x, cond), want, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        net.denoiser.layers[-1].linear2.weight.mul_(2.0)
+    with torch.inference_mode():
+        torch.testing.assert_close(fast(x, cond), net.denoise(x, cond), rtol=1e-5, atol=1e-5)
+
+
+def test_shipped_predictor_samples_with_the_inference_denoiser() -> None:
+    pred = IntentionPredictor.load(WEIGHTS)
+    assert isinstance(pred.sampler.denoise, InferenceDenoiser)
+    mean, std = pred.predict(_past())
+    pred.reseed()
+    pred.sampler.denoise = pred.net.denoise  # the module's own transformer
+    m2, s2 = pred.predict(_past())
+    np.testing.assert_allclose(mean, m2, atol=1e-6)
+    np.testing.assert_allclose(std, s2, atol=1e-6)
 
 
 def test_ddim_timesteps() -> None:

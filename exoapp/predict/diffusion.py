@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,6 +45,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional
 
 from exoapp.errors import ExoappError
 from exoapp.predict.base import DEFAULT_HORIZON, DEFAULT_N_PAST, DEFAULT_RATE_HZ, N_JOINTS, Vec, check_past
@@ -188,11 +190,56 @@ def antithetic_noise(B: int, samples: int, H: int, gen: torch.Generator) -> torc
     return torch.cat(parts, dim=1)
 
 
+class InferenceDenoiser:
+    """:meth:`DiffusionNet.denoise` for sampling, faster on one CPU thread.
+
+    The same operations as the network's ``nn.TransformerEncoder`` (pre-norm, exact GELU, no
+    dropout), on the same parameter tensors (references, so in-place updates are seen), with the
+    attention done by ``scaled_dot_product_attention``. In inference ``nn.MultiheadAttention``
+    takes PyTorch's fused "fast path" instead, whose softmax over a last dimension of 7 (the
+    future steps) is several times slower than over 8 on this CPU. Measured on whole predictions,
+    module against this, with the largest difference of their outputs: ``python -c "from
+    exoapp.predict.diffusion import compare_denoisers; compare_denoisers()"``. They agree to
+    float32 rounding (tests/test_predictor.py); training keeps the module.
+    """
+
+    def __init__(self, net: DiffusionNet) -> None:
+        self.net = net
+        self.layers: list[tuple[Any, ...]] = []
+        for layer in net.denoiser.layers:
+            if not (layer.norm_first and layer.activation is functional.gelu and layer.self_attn.batch_first):
+                raise ExoappError("InferenceDenoiser needs pre-norm, GELU, batch-first layers")
+            a = layer.self_attn
+            self.layers.append(
+                (
+                    (layer.norm1.weight, layer.norm1.bias, layer.norm1.eps),
+                    (a.in_proj_weight, a.in_proj_bias, a.out_proj.weight, a.out_proj.bias, a.num_heads),
+                    (layer.norm2.weight, layer.norm2.bias, layer.norm2.eps),
+                    (layer.linear1.weight, layer.linear1.bias, layer.linear2.weight, layer.linear2.bias),
+                )
+            )
+
+    def __call__(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        h = net.inp(x) + net.pos[None] + cond[:, None]
+        B, L, D = h.shape
+        for (n1w, n1b, e1), (wi, bi, wo, bo, nh), (n2w, n2b, e2), (w1, b1, w2, b2) in self.layers:
+            y = functional.layer_norm(h, (D,), n1w, n1b, e1)
+            qkv = functional.linear(y, wi, bi).view(B, L, 3, nh, D // nh).permute(2, 0, 3, 1, 4)
+            o = functional.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
+            h = h + functional.linear(o.transpose(1, 2).reshape(B, L, D), wo, bo)
+            y = functional.layer_norm(h, (D,), n2w, n2b, e2)
+            h = h + functional.linear(functional.gelu(functional.linear(y, w1, b1)), w2, b2)
+        return net.out(net.norm(h))
+
+
 class Sampler:
     """DDIM (η = 0) for one network and one step count, with the time conditioning precomputed."""
 
     def __init__(self, net: DiffusionNet, ddim_steps: int) -> None:
         self.net = net
+        # ε̂(x, cond); compare_denoisers() swaps in the module's own to measure the difference.
+        self.denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = InferenceDenoiser(net)
         self.steps = ddim_timesteps(min(net.arch.ddim_start, net.arch.T), ddim_steps)
         ab = net.alpha_bar
         with torch.inference_mode():
@@ -208,7 +255,7 @@ class Sampler:
         c = net.encode(feats).repeat_interleave(samples, dim=0)  # (B*S, d)
         x = antithetic_noise(B, samples, H, gen).view(B * samples, H, N_JOINTS)
         for k, tc in enumerate(self.t_cond):
-            eps = net.denoise(x, c + tc)
+            eps = self.denoise(x, c + tc)
             a, ap = self.ab[k], self.ab_prev[k]
             x0 = ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp_(-X0_CLIP, X0_CLIP)
             if ap >= 1.0:
@@ -418,6 +465,43 @@ def latency_sweep(
                 f"p50 {r['p50_us']:8.1f} µs  p99 {r['p99_us']:8.1f} µs"
             )
     return rows
+
+
+def compare_denoisers(path: Path | str | None = None, n: int = 40, rounds: int = 8) -> dict[str, Any]:
+    """Latency of one prediction (shipped weights, 32 samples, one thread) with the module's
+    denoiser against :class:`InferenceDenoiser`, in alternating rounds of ``n`` calls so that a
+    drifting host weighs on both alike, and the largest difference of their means and stds (rad)."""
+    pred = IntentionPredictor.load(path or default_weights_path())
+    fast, module = pred.sampler.denoise, pred.net.denoise
+    rng = np.random.default_rng(0)
+    base = np.radians([-10.0, 30.0, 0.0, 45.0, 0.0])
+    pasts = base + np.cumsum(rng.normal(0, 0.003, (n, pred.n_past, N_JOINTS)), axis=1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    times: dict[str, list[float]] = {"module": [], "inference": []}
+    out: dict[str, list[np.ndarray]] = {"module": [], "inference": []}
+    try:
+        for r in range(rounds):
+            for name, fn in (("module", module), ("inference", fast)):
+                pred.sampler.denoise = fn
+                pred.reseed()
+                for i in range(n):
+                    t0 = time.perf_counter_ns()
+                    m, sd = pred.predict(pasts[i])
+                    times[name].append((time.perf_counter_ns() - t0) / 1e3)
+                    if r == 0:
+                        out[name].append(np.concatenate([m, sd]))
+    finally:
+        pred.sampler.denoise = fast
+        torch.set_num_threads(threads)
+    diff = max(float(np.abs(a - b).max()) for a, b in zip(out["module"], out["inference"], strict=True))
+    res: dict[str, Any] = {"max_abs_diff_rad": diff}
+    for name, v in times.items():
+        p50, p99 = (round(float(np.percentile(v, k)), 1) for k in (50, 99))
+        res[name] = {"p50_us": p50, "p99_us": p99}
+        print(f"{name:9s}  p50 {res[name]['p50_us']:8.1f} µs  p99 {res[name]['p99_us']:8.1f} µs")
+    print(f"largest difference of mean and std: {diff:.2e} rad")
+    return res
 
 
 def default_weights_path() -> Path:
