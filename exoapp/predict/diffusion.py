@@ -37,7 +37,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -415,14 +416,28 @@ def bench_predict(
     return {**latency(pred, n), "samples": pred.samples, "ddim_steps": pred.ddim_steps, "threads": 1}
 
 
-def latency(pred: IntentionPredictor, n: int) -> dict[str, float]:
-    """p50/p99 (µs) of ``n`` single predictions on one torch thread (20 warm-up calls first)."""
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """torch on one CPU thread (how the predictor runs in a session), restored afterwards."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        rng = np.random.default_rng(0)
-        base = np.radians([-10.0, 30.0, 0.0, 45.0, 0.0])
-        pasts = base + np.cumsum(rng.normal(0, 0.003, (n + 20, pred.n_past, N_JOINTS)), axis=1)
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def bench_histories(n: int, n_past: int) -> np.ndarray:
+    """``n`` reproducible random-walk histories (n, n_past, 5) rad around a mid-range pose."""
+    rng = np.random.default_rng(0)
+    base = np.radians([-10.0, 30.0, 0.0, 45.0, 0.0])
+    return base + np.cumsum(rng.normal(0, 0.003, (n, n_past, N_JOINTS)), axis=1)
+
+
+def latency(pred: IntentionPredictor, n: int) -> dict[str, float]:
+    """p50/p99 (µs) of ``n`` single predictions on one torch thread (20 warm-up calls first)."""
+    with one_thread():
+        pasts = bench_histories(n + 20, pred.n_past)
         dt = np.empty(n)
         cpu = np.empty(n)
         for i in range(20):
@@ -432,8 +447,6 @@ def latency(pred: IntentionPredictor, n: int) -> dict[str, float]:
             pred.predict(pasts[20 + i])
             dt[i] = (time.perf_counter_ns() - t0) / 1e3
             cpu[i] = (time.thread_time_ns() - c0) / 1e3
-    finally:
-        torch.set_num_threads(threads)
     return {
         "p50_us": round(float(np.percentile(dt, 50)), 1),
         "p99_us": round(float(np.percentile(dt, 99)), 1),
@@ -473,27 +486,23 @@ def compare_denoisers(path: Path | str | None = None, n: int = 40, rounds: int =
     drifting host weighs on both alike, and the largest difference of their means and stds (rad)."""
     pred = IntentionPredictor.load(path or default_weights_path())
     fast, module = pred.sampler.denoise, pred.net.denoise
-    rng = np.random.default_rng(0)
-    base = np.radians([-10.0, 30.0, 0.0, 45.0, 0.0])
-    pasts = base + np.cumsum(rng.normal(0, 0.003, (n, pred.n_past, N_JOINTS)), axis=1)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    pasts = bench_histories(n, pred.n_past)
     times: dict[str, list[float]] = {"module": [], "inference": []}
     out: dict[str, list[np.ndarray]] = {"module": [], "inference": []}
-    try:
-        for r in range(rounds):
-            for name, fn in (("module", module), ("inference", fast)):
-                pred.sampler.denoise = fn
-                pred.reseed()
-                for i in range(n):
-                    t0 = time.perf_counter_ns()
-                    m, sd = pred.predict(pasts[i])
-                    times[name].append((time.perf_counter_ns() - t0) / 1e3)
-                    if r == 0:
-                        out[name].append(np.concatenate([m, sd]))
-    finally:
-        pred.sampler.denoise = fast
-        torch.set_num_threads(threads)
+    with one_thread():
+        try:
+            for r in range(rounds):
+                for name, fn in (("module", module), ("inference", fast)):
+                    pred.sampler.denoise = fn
+                    pred.reseed()
+                    for i in range(n):
+                        t0 = time.perf_counter_ns()
+                        m, sd = pred.predict(pasts[i])
+                        times[name].append((time.perf_counter_ns() - t0) / 1e3)
+                        if r == 0:
+                            out[name].append(np.concatenate([m, sd]))
+        finally:
+            pred.sampler.denoise = fast
     diff = max(float(np.abs(a - b).max()) for a, b in zip(out["module"], out["inference"], strict=True))
     res: dict[str, Any] = {"max_abs_diff_rad": diff}
     for name, v in times.items():
