@@ -212,3 +212,30 @@ def test_hold_is_stable_on_the_seas(tmp_path: Path) -> None:
     assert qd.max() < 1.0, qd.max(axis=0)
     n = len(qd) // 4
     assert tau_s[-n:].max() <= tau_s[:n].max() + 0.5  # no growing oscillation
+
+
+@pytest.mark.parametrize(("field", "index"), [("age_q_s", 0), ("age_theta_s", 1), ("age_tau_e_s", 4)])
+def test_sensor_data_of_unknown_age_is_stale(field: str, index: int) -> None:
+    """A NaN age stops like an old one, wherever it is: Python's max() passes over a NaN that is
+    not first, so the check must not rest on the maximum alone."""
+    from exoapp.config import AppConfig
+    from exoapp.control.safety import Safety, SafetyLimits
+    from exoapp.robot.dynamics import Dynamics
+
+    events: list[tuple[str, str]] = []
+    safety = Safety(
+        SafetyLimits.from_config(AppConfig()),
+        Dynamics.for_segments(0.3, 0.26),
+        1e-3,
+        lambda kind, message, **_: events.append((kind, message)),
+    )
+    s = Sensors()
+    s.q[:] = np.radians([0.0, 10.0, 0.0, 30.0, 0.0])  # inside every range and pair limit
+    u = np.zeros(5)
+    safety.apply(0.0, s, u)
+    assert safety.state == State.OK and not safety.flags & Flag.STALE
+    getattr(s, field)[index] = math.nan
+    safety.apply(1e-3, s, u)
+    assert safety.flags & Flag.STALE
+    assert safety.state == State.STOPPING
+    assert ("safety.stale", "sensor data of unknown age (NaN)") in events

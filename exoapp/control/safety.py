@@ -154,6 +154,7 @@ class Safety:
         # costs less than a numpy call each), with the same arithmetic as the numpy form.
         self._qd_max_l = np.asarray(limits.qd_max, dtype=float).tolist()
         self._tau_e_max_l = np.asarray(limits.tau_e_max, dtype=float).tolist()
+        self._tau_max_l = np.asarray(limits.tau_max, dtype=float).tolist()
         self._soft_lo_l = self._soft_lo.tolist()
         self._soft_hi_l = self._soft_hi.tolist()
         self._q_prev_l: list[float] = [0.0] * 5
@@ -213,8 +214,8 @@ class Safety:
     def apply(self, t: float, s: Sensors, u: Vec) -> Command:
         """Check the sensors and the controller's u; return the command to send.
 
-        Written for the 1 kHz path: flags are plain ints, and each check is one or two numpy
-        calls on 5-vectors; the detailed message is built only when a check fires.
+        Written for the 1 kHz path: flags are plain ints, each check runs on the vectors' float
+        lists (made once a tick), and the detailed message is built only when a check fires.
         """
         lim = self.lim
         cmd = self.cmd
@@ -227,19 +228,25 @@ class Safety:
         flags = 0
         q, qd, tau_e = s.q, s.qd, s.tau_e
         tmp = self._tmp
-        # A NaN or inf anywhere makes the sum non-finite: one reduction per array (np.add.reduce
-        # is what ndarray.sum calls, without its Python wrapper).
-        finite = math.isfinite(
-            float(_sum(q)) + float(_sum(qd)) + float(_sum(tau_e)) + float(_sum(s.thetad)) + float(_sum(u))
-        )
+        # The checks below read the 5-vectors as float lists, made once: on five values the
+        # built-ins cost a fraction of a numpy reduction each (a NaN or inf anywhere makes the
+        # sum non-finite).
+        q_i, qd_i, tau_e_i = q.tolist(), qd.tolist(), tau_e.tolist()
+        finite = math.isfinite(sum(q_i) + sum(qd_i) + sum(tau_e_i) + sum(s.thetad.tolist()) + sum(u.tolist()))
         if not finite:
             flags |= F_NONFINITE
             self.request_stop("non-finite sensor value or command", Flag.NONFINITE)
-        stale = max(float(_max(s.age_q_s)), float(_max(s.age_theta_s)), float(_max(s.age_tau_e_s)))
-        if stale > lim.stale_s:
+        ages = s.age_q_s.tolist() + s.age_theta_s.tolist() + s.age_tau_e_s.tolist()
+        stale = max(ages)
+        # max() passes over a NaN that is not first, so the sum catches one anywhere: data of
+        # unknown age is stale.
+        if stale > lim.stale_s or math.isnan(sum(ages)):
             flags |= F_STALE
             self.request_stop(
-                f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)", Flag.STALE
+                f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)"
+                if not math.isnan(sum(ages))
+                else "sensor data of unknown age (NaN)",
+                Flag.STALE,
             )
         if s.faults:
             flags |= F_BACKEND
@@ -249,7 +256,6 @@ class Safety:
             return self.apply(t, s, u)
         wall = self._wall
         if finite:
-            q_i = q.tolist()
             # max |q - q_prev| > jump
             if self._have_prev and max(map(abs, map(_sub, q_i, self._q_prev_l))) > lim.jump:
                 j = int(np.argmax(np.abs(q - self._q_prev)))
@@ -287,13 +293,13 @@ class Safety:
                 acc[:] = 0.0
                 self._frozen_k = 0
             # max(|q̇| - q̇_max) > 0, max(|τ_e| - τ_e_max) > 0
-            if max(map(_sub, map(abs, qd.tolist()), self._qd_max_l)) > 0.0:
+            if max(map(_sub, map(abs, qd_i), self._qd_max_l)) > 0.0:
                 j = int(np.argmax(np.abs(qd) - lim.qd_max))
                 flags |= F_VELOCITY
                 self.request_stop(
                     f"joint {j + 1} velocity {qd[j]:.2f} rad/s beyond {lim.qd_max[j]:.2f}", Flag.VELOCITY
                 )
-            if max(map(_sub, map(abs, tau_e.tolist()), self._tau_e_max_l)) > 0.0:
+            if max(map(_sub, map(abs, tau_e_i), self._tau_e_max_l)) > 0.0:
                 j = int(np.argmax(np.abs(tau_e) - lim.tau_e_max))
                 flags |= F_TAU_E
                 self.request_stop(
@@ -381,7 +387,7 @@ class Safety:
                 np.multiply(hold, self._release, out=out)
         if not finite and not math.isfinite(float(_sum(out))):
             out[:] = 0.0
-        if float(_max(np.subtract(np.abs(out, out=tmp), lim.tau_max, out=tmp))) > 0.0:
+        if max(map(_sub, map(abs, out.tolist()), self._tau_max_l)) > 0.0:
             flags |= F_TORQUE_SAT
             self._raise(Flag.TORQUE_SAT, "command saturated at the torque limit")
             np.clip(out, -lim.tau_max, lim.tau_max, out=cmd.u)
