@@ -102,6 +102,7 @@ class SimBackend:
         self._fa, self._fb = np.asarray(f.a_Nm), np.asarray(f.b_Nm)
         self._fc, self._fd = np.asarray(f.c_s_rad), np.asarray(f.d_Nms_rad)
         self._neg_fc = -self._fc
+        self._fric_l = (self._fa.tolist(), self._fb.tolist(), self._neg_fc.tolist(), self._fd.tolist())
         sn = sc.sensors
         self._sigma = np.r_[
             [sn.q_noise_rad] * 5,
@@ -137,8 +138,6 @@ class SimBackend:
         self._tau_max2, self._neg_tau_max2 = self.tau_max[:2], -self.tau_max[:2]
         self._tau12, self._tau_sea = self._tau[:2], self._tau[2:]
         self._q_sea, self._qd_sea = self.q[2:], self.qd[2:]
-        self._f_av = np.zeros(3)
-        self._f_t = np.zeros(3)
         self._spring = np.zeros(3)
         self._noise = np.zeros(27)
         nv = self._noise
@@ -250,22 +249,18 @@ class SimBackend:
         self._tau_sea[:] = self.sea.step(u5[2:], self._q_sea)
         self.world.interaction_torque(self.t, q, qd, self.tau_e_true)
         tau += self.tau_e_true
-        # friction_magnitude(qd[2:], a, b, c, d) = a + b·exp(−c|q̇|) + d|q̇|, the same operations
-        # into preallocated buffers.
-        av, fr = self._f_av, self._f_t
-        np.abs(self._qd_sea, out=av)
-        np.multiply(self._neg_fc, av, out=fr)
-        np.exp(fr, out=fr)
-        fr *= self._fb
-        np.add(self._fa, fr, out=fr)
-        av *= self._fd
-        fr += av
+        # friction_magnitude(qd[2:], a, b, c, d) = a + b·exp(−c|q̇|) + d|q̇|: the same operations
+        # in the same order on three floats, which costs less than a numpy call per operation.
+        fr = [
+            a + math.exp(nc * av) * b + av * d
+            for a, b, nc, d, av in zip(*self._fric_l, map(abs, self._qd_sea.tolist()), strict=True)
+        ]
         p.setJointMotorControlArray(
             self.body,
             self.sea_idx,
             p.VELOCITY_CONTROL,
             targetVelocities=self._zero3,
-            forces=fr.tolist(),
+            forces=fr,
             physicsClientId=c,
         )
         p.setJointMotorControlArray(
