@@ -139,6 +139,9 @@ class SimBackend:
         self._tau12, self._tau_sea = self._tau[:2], self._tau[2:]
         self._q_sea, self._qd_sea = self.q[2:], self.qd[2:]
         self._spring = np.zeros(3)
+        # _step stores PyBullet's floats through memoryviews of the state arrays (an item store
+        # costs a tenth of assigning a list to a slice); the arrays are never rebound.
+        self._state_views = (memoryview(self.q), memoryview(self.qd), memoryview(self.tau_f_true))
         self._noise = np.zeros(27)
         nv = self._noise
         self._n_q, self._n_qd, self._n_theta, self._n_thetad = nv[0:5], nv[5:10], nv[10:13], nv[13:16]
@@ -269,9 +272,12 @@ class SimBackend:
         p.stepSimulation(physicsClientId=c)
         self.t += self._h
         states = p.getJointStates(self.body, self.jidx, physicsClientId=c)
-        q[:] = [st[0] for st in states]
-        qd[:] = [st[1] for st in states]
-        self.tau_f_true[:] = [st[3] for st in states[2:]]  # the friction motor's applied torque
+        mq, mqd, mtf = self._state_views
+        for i, st in enumerate(states):
+            mq[i] = st[0]
+            mqd[i] = st[1]
+            if i >= 2:
+                mtf[i - 2] = st[3]  # the friction motor's applied torque
 
     def _measure(self) -> None:
         """Fill the sensor snapshot from the true state: noise, bias, quantization.

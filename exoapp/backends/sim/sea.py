@@ -28,6 +28,14 @@ class SeaBank:
         self.set_dt(dt_s)
         self._u = np.zeros(3)  # the saturated torque of the last step
         self.tau_avg = np.zeros(3)  # average spring torque over the last step (applied to the link)
+        # step() writes each float through a memoryview of these arrays: an item store costs a
+        # tenth of assigning a list to a slice. The arrays are never rebound, only written.
+        self._views = (
+            memoryview(self._u),
+            memoryview(self.tau_avg),
+            memoryview(self.theta),
+            memoryview(self.thetad),
+        )
 
     def set_dt(self, dt_s: float) -> None:
         self.dt = dt_s
@@ -70,27 +78,25 @@ class SeaBank:
 
         Computed per joint on floats (min/max keep NaN as np.minimum/np.maximum do).
         """
-        uc, tau_avg, theta, thetad = [], [], [], []
-        for (K, w, c, s, mc, ms, tmax, ntmax, vmax, nvmax), u_in, qi, th, v0 in zip(
-            self._per_joint,
-            u.tolist(),
-            q_sea.tolist(),
-            self.theta.tolist(),
-            self.thetad.tolist(),
-            strict=True,
+        uc, tau_avg, theta, thetad = self._views
+        for i, ((K, w, c, s, mc, ms, tmax, ntmax, vmax, nvmax), u_in, qi, th, v0) in enumerate(
+            zip(
+                self._per_joint,
+                u.tolist(),
+                q_sea.tolist(),
+                self.theta.tolist(),  # read whole before the loop writes the new state
+                self.thetad.tolist(),
+                strict=True,
+            )
         ):
             ui = max(min(u_in, tmax), ntmax)  # NaN stays NaN (first argument)
             teq = qi + ui / K
             e0 = th - teq
             vw = v0 / w
-            uc.append(ui)
-            tau_avg.append(ui + K * (e0 * mc + vw * ms))
-            theta.append(teq + (e0 * c + vw * s))
-            thetad.append(max(min(-e0 * w * s + v0 * c, vmax), nvmax))
-        self._u[:] = uc
-        self.tau_avg[:] = tau_avg
-        self.theta[:] = theta
-        self.thetad[:] = thetad
+            uc[i] = ui
+            tau_avg[i] = ui + K * (e0 * mc + vw * ms)
+            theta[i] = teq + (e0 * c + vw * s)
+            thetad[i] = max(min(-e0 * w * s + v0 * c, vmax), nvmax)
         return self.tau_avg
 
     def spring_torque(self, q_sea: Vec, out: Vec | None = None) -> Vec:
