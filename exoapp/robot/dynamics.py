@@ -62,10 +62,11 @@ class Dynamics:
     def mass_matrix(self, q: Vec) -> Vec:
         """M(q), symmetric (filled from the upper triangle where crba leaves the lower one)."""
         M = pin.crba(self.model, self.data, q)
+        if self._crba_full:
+            return M  # the binding's own symmetrized copy: a new array, nothing to fill
         out = self._M
         out[:] = M
-        if not self._crba_full:
-            out[self._lower] = M.T[self._lower]
+        out[self._lower] = M.T[self._lower]
         return out
 
     def coriolis_matrix(self, q: Vec, qd: Vec) -> Vec:
