@@ -311,6 +311,36 @@ def sessions_cmd(
 
 
 @app.command()
+def compare(
+    a: Annotated[Path, typer.Argument(help="a session folder")],
+    b: Annotated[Path, typer.Argument(help="the session folder to compare it with")],
+    timing: Annotated[
+        bool, typer.Option("--timing", help="also compare the wall-clock columns (lateness, tick time)")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
+) -> None:
+    """Compare two sessions' recorded signals and events, column by column (exit 1 if they differ).
+
+    The same --fast command at two commits records identical signals unless the change reached
+    what the robot does: run it before and after a refactor, and compare.
+    """
+    from exoapp.sessions.compare import compare_sessions
+
+    try:
+        result = compare_sessions(a, b, timing=timing)
+    except ExoappError as e:
+        _fail(e)
+        return
+    if as_json:
+        typer.echo(json.dumps(result.as_dict(), indent=2))
+    else:
+        for line in result.lines():
+            typer.echo(line)
+    if not result.identical:
+        raise typer.Exit(1)
+
+
+@app.command()
 def view(
     session: Annotated[Path, typer.Argument(help="a session folder")],
     layout: Annotated[bool, typer.Option(help="print the viewer's layout (views and tabs) instead")] = False,
