@@ -40,7 +40,7 @@ class Comparison:
     b: str
     rows: tuple[int, int]
     compared: list[str] = field(default_factory=list)  # the columns compared
-    only_in: tuple[list[str], list[str]] = ([], [])  # columns only one session has
+    only_in: tuple[list[str], list[str]] = field(default_factory=lambda: ([], []))  # in one session only
     columns: list[ColumnDiff] = field(default_factory=list)
     events: tuple[int, int] = (0, 0)
     first_event_diff: int | None = None  # index of the first event that differs (tick, kind, message)
