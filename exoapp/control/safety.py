@@ -240,12 +240,13 @@ class Safety:
         stale = max(ages)
         # max() passes over a NaN that is not first, so the sum catches one anywhere: data of
         # unknown age is stale.
-        if stale > lim.stale_s or math.isnan(sum(ages)):
+        unknown = math.isnan(sum(ages))
+        if stale > lim.stale_s or unknown:
             flags |= F_STALE
             self.request_stop(
-                f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)"
-                if not math.isnan(sum(ages))
-                else "sensor data of unknown age (NaN)",
+                "sensor data of unknown age (NaN)"
+                if unknown
+                else f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)",
                 Flag.STALE,
             )
         if s.faults:

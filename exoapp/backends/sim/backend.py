@@ -99,10 +99,13 @@ class SimBackend:
             h,
         )
         f = sc.friction
-        self._fa, self._fb = np.asarray(f.a_Nm), np.asarray(f.b_Nm)
-        self._fc, self._fd = np.asarray(f.c_s_rad), np.asarray(f.d_Nms_rad)
-        self._neg_fc = -self._fc
-        self._fric_l = (self._fa.tolist(), self._fb.tolist(), self._neg_fc.tolist(), self._fd.tolist())
+        # a, b, −c, d of eq. (38) per SEA joint, as floats for _step
+        self._fric_l = (
+            [float(x) for x in f.a_Nm],
+            [float(x) for x in f.b_Nm],
+            [-float(x) for x in f.c_s_rad],
+            [float(x) for x in f.d_Nms_rad],
+        )
         sn = sc.sensors
         self._sigma = np.r_[
             [sn.q_noise_rad] * 5,
