@@ -31,9 +31,65 @@ from exoapp.backends.sim._pybullet import p
 from exoapp.backends.sim.sea import SeaBank
 from exoapp.config import AppConfig
 from exoapp.errors import BackendError
+from exoapp.jit import njit
 from exoapp.robot.urdf import ACTIVE_JOINTS, generate_urdf, validate_urdf
 
 Vec = NDArray[np.float64]
+_NOISE_BLOCK = 128  # ticks of sensor noise drawn at once (SimBackend._measure)
+
+
+@njit("void(f8[::1], f8[::1], f8[::1], f8[:, ::1], f8[::1])")
+def _joint_torque(tau, tau_e, qd_sea, fric, fr):
+    """τ += τ_e, and the friction motors' force limit of joints 3-5, eq. (38) first line:
+    |τ_f| = a + exp(−c|q̇|)·b + |q̇|·d (fric rows a, b, −c, d), in SimBackend._step's order."""
+    for i in range(5):
+        tau[i] += tau_e[i]
+    for i in range(3):
+        av = abs(qd_sea[i])
+        fr[i] = fric[0, i] + math.exp(fric[2, i] * av) * fric[1, i] + av * fric[3, i]
+
+
+@njit(
+    "void(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1],"
+    " f8, f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])"
+)
+def _sense(
+    q,
+    qd,
+    theta,
+    thetad,
+    q_sea,
+    tau_f,
+    tau_e,
+    bias,
+    noise,
+    K,
+    quant,
+    s_q,
+    s_qd,
+    s_theta,
+    s_thetad,
+    s_tau_s,
+    s_tau_j,
+    s_tau_e,
+    spring,
+):
+    """The sensor snapshot from the true state, noise (rows of _measure's block: q, q̇, θ, θ̇,
+    τ_s, τ_j, τ_e) and quantization; the operations and order of the numpy code it replaced."""
+    for i in range(5):
+        x = q[i] + noise[i]
+        if quant > 0:
+            x = np.rint(x / quant) * quant  # ndarray.round: half to even
+        s_q[i] = x
+        s_qd[i] = qd[i] + noise[5 + i]
+        s_tau_e[i] = (tau_e[i] + bias[i]) + noise[22 + i]
+    for i in range(3):
+        s_theta[i] = theta[i] + noise[10 + i]
+        s_thetad[i] = thetad[i] + noise[13 + i]
+        sp = (theta[i] - q_sea[i]) * K[i]  # spring torque K(θ − q)
+        spring[i] = sp
+        s_tau_s[i] = sp + noise[16 + i]
+        s_tau_j[i] = (sp + tau_f[i]) + noise[19 + i]
 
 
 class World(Protocol):
@@ -99,13 +155,8 @@ class SimBackend:
             h,
         )
         f = sc.friction
-        # a, b, −c, d of eq. (38) per SEA joint, as floats for _step
-        self._fric_l = (
-            [float(x) for x in f.a_Nm],
-            [float(x) for x in f.b_Nm],
-            [-float(x) for x in f.c_s_rad],
-            [float(x) for x in f.d_Nms_rad],
-        )
+        # a, b, −c, d of eq. (38) per SEA joint, the rows _joint_torque reads
+        self._fric = np.array([f.a_Nm, f.b_Nm, [-float(x) for x in f.c_s_rad], f.d_Nms_rad], dtype=float)
         sn = sc.sensors
         self._sigma = np.r_[
             [sn.q_noise_rad] * 5,
@@ -133,7 +184,7 @@ class SimBackend:
         self.tau_e_true = np.zeros(5)
         self.tau_f_true = np.zeros(3)
         self._tau = np.zeros(5)
-        self._fric = np.zeros(3)
+        self._fr = np.zeros(3)  # the friction motors' force limits this step
         self._zero3 = [0.0, 0.0, 0.0]
         # Views and scratch for _step/_measure, made once: each slice or temporary costs ~0.2-1 µs
         # and the step runs `substeps` times a tick.
@@ -146,9 +197,12 @@ class SimBackend:
         # costs a tenth of assigning a list to a slice); the arrays are never rebound.
         self._state_views = (memoryview(self.q), memoryview(self.qd), memoryview(self.tau_f_true))
         self._noise = np.zeros(27)
-        nv = self._noise
-        self._n_q, self._n_qd, self._n_theta, self._n_thetad = nv[0:5], nv[5:10], nv[10:13], nv[13:16]
-        self._n_tau_s, self._n_tau_j, self._n_tau_e = nv[16:19], nv[19:22], nv[22:27]
+        # The noise is drawn _NOISE_BLOCK ticks at a time and scaled once: the generator fills an
+        # array with the same values, in the same order, as one call a tick, but a call costs
+        # 1.5 µs in isolation and 4-10 µs inside the session's tick (it releases the GIL and its
+        # code is cold), against 13 ns a value. Refilling 128 ticks costs about 50 µs.
+        self._noise_rows = np.zeros((_NOISE_BLOCK, 27))
+        self._noise_next = _NOISE_BLOCK  # the next unused row; the first _measure fills the block
         self._truth: dict[str, Any] = {
             "label_anomaly": False,
             "tau_e": self.tau_e_true,
@@ -254,19 +308,15 @@ class SimBackend:
         np.maximum(tau12, self._neg_tau_max2, out=tau12)
         self._tau_sea[:] = self.sea.step(u5[2:], self._q_sea)
         self.world.interaction_torque(self.t, q, qd, self.tau_e_true)
-        tau += self.tau_e_true
-        # friction_magnitude(qd[2:], a, b, c, d) = a + b·exp(−c|q̇|) + d|q̇|: the same operations
-        # in the same order on three floats, which costs less than a numpy call per operation.
-        fr = [
-            a + math.exp(nc * av) * b + av * d
-            for a, b, nc, d, av in zip(*self._fric_l, map(abs, self._qd_sea.tolist()), strict=True)
-        ]
+        # τ += τ_e; friction_magnitude(qd[2:], a, b, c, d) = a + b·exp(−c|q̇|) + d|q̇| with the
+        # same operations in the same order (math.exp is libm's, as np.exp's result is here).
+        _joint_torque(tau, self.tau_e_true, self._qd_sea, self._fric, self._fr)
         p.setJointMotorControlArray(
             self.body,
             self.sea_idx,
             p.VELOCITY_CONTROL,
             targetVelocities=self._zero3,
-            forces=fr,
+            forces=self._fr.tolist(),
             physicsClientId=c,
         )
         p.setJointMotorControlArray(
@@ -285,27 +335,24 @@ class SimBackend:
     def _measure(self) -> None:
         """Fill the sensor snapshot from the true state: noise, bias, quantization.
 
-        One normal draw of all 27 noise values per tick into a preallocated buffer, scaled by a
-        preallocated sigma vector.
+        All 27 noise values of a tick come from one row of a block drawn ahead and scaled by the
+        sigma vector (the values the per-tick draw gave, bit for bit).
         """
         s = self.sensors
-        noise = self.rng.standard_normal(out=self._noise)
-        noise *= self._sigma
+        i = self._noise_next
+        rows = self._noise_rows
+        if i == _NOISE_BLOCK:
+            self.rng.standard_normal(out=rows)
+            rows *= self._sigma
+            i = 0
+        self._noise[:] = rows[i]
+        self._noise_next = i + 1
         s.t_s = self.t
-        q = s.q
-        np.add(self.q, self._n_q, out=q)
-        if self._quant > 0:
-            q /= self._quant
-            q.round(out=q)  # what np.round calls, without its wrapper
-            q *= self._quant
-        np.add(self.qd, self._n_qd, out=s.qd)
-        np.add(self.sea.theta, self._n_theta, out=s.theta)
-        np.add(self.sea.thetad, self._n_thetad, out=s.thetad)
-        spring = self.sea.spring_torque(self._q_sea, out=self._spring)
-        np.add(spring, self._n_tau_s, out=s.tau_s)
-        np.add(spring, self.tau_f_true, out=s.tau_j)
-        s.tau_j += self._n_tau_j
-        np.add(self.tau_e_true, self._tau_e_bias, out=s.tau_e)
-        s.tau_e += self._n_tau_e
+        sea = self.sea
+        _sense(
+            self.q, self.qd, sea.theta, sea.thetad, self._q_sea, self.tau_f_true, self.tau_e_true,
+            self._tau_e_bias, self._noise, sea.K, self._quant,
+            s.q, s.qd, s.theta, s.thetad, s.tau_s, s.tau_j, s.tau_e, self._spring,
+        )  # fmt: skip
         s.age_q_h_s = self.world.healthy_side(self.t, s.q_h)
         self._truth["label_anomaly"] = self.world.label(self.t)

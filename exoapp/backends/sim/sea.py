@@ -10,7 +10,37 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from exoapp.jit import njit
+
 Vec = NDArray[np.float64]
+
+
+@njit("void(f8[:], f8[:], f8[:, ::1], f8[::1], f8[::1], f8[::1], f8[::1])")
+def _sea_step(u, q, const, uc, tau_avg, theta, thetad):
+    """SeaBank.step's arithmetic per joint, in its order; const rows K, ω, cos ωh, sin ωh, mean
+    cos, mean sin, torque limit, speed limit. The saturation compares rather than calls min/max,
+    so a NaN passes through as it does through np.minimum."""
+    for i in range(3):
+        K, w, c, s = const[0, i], const[1, i], const[2, i], const[3, i]
+        mc, ms, tmax, vmax = const[4, i], const[5, i], const[6, i], const[7, i]
+        ui = u[i]
+        if ui > tmax:
+            ui = tmax
+        elif ui < -tmax:
+            ui = -tmax
+        teq = q[i] + ui / K
+        e0 = theta[i] - teq
+        v0 = thetad[i]
+        vw = v0 / w
+        uc[i] = ui
+        tau_avg[i] = ui + K * (e0 * mc + vw * ms)
+        theta[i] = teq + (e0 * c + vw * s)
+        v = -e0 * w * s + v0 * c
+        if v > vmax:
+            v = vmax
+        elif v < -vmax:
+            v = -vmax
+        thetad[i] = v
 
 
 class SeaBank:
@@ -21,21 +51,11 @@ class SeaBank:
         self.B = np.asarray(inertia, dtype=float)
         self.tau_max = np.asarray(tau_max, dtype=float)
         self.speed_max = np.asarray(speed_max, dtype=float)
-        self._neg_tau_max = -self.tau_max
-        self._neg_speed_max = -self.speed_max
         self.theta = np.zeros(3)
         self.thetad = np.zeros(3)
         self.set_dt(dt_s)
         self._u = np.zeros(3)  # the saturated torque of the last step
         self.tau_avg = np.zeros(3)  # average spring torque over the last step (applied to the link)
-        # step() writes each float through a memoryview of these arrays: an item store costs a
-        # tenth of assigning a list to a slice. The arrays are never rebound, only written.
-        self._views = (
-            memoryview(self._u),
-            memoryview(self.tau_avg),
-            memoryview(self.theta),
-            memoryview(self.thetad),
-        )
 
     def set_dt(self, dt_s: float) -> None:
         self.dt = dt_s
@@ -45,22 +65,9 @@ class SeaBank:
         self._c, self._s = np.cos(wt), np.sin(wt)
         self._mean_c = self._s / wt  # mean of cos(wt) over the step
         self._mean_s = (1.0 - self._c) / wt  # mean of sin(wt) over the step
-        # Per-joint constants as Python floats for step(): three joints, so plain float arithmetic
-        # (the same IEEE operations numpy does element-wise) beats a numpy call per operation.
-        self._per_joint = list(
-            zip(
-                self.K.tolist(),
-                w.tolist(),
-                self._c.tolist(),
-                self._s.tolist(),
-                self._mean_c.tolist(),
-                self._mean_s.tolist(),
-                self.tau_max.tolist(),
-                self._neg_tau_max.tolist(),
-                self.speed_max.tolist(),
-                self._neg_speed_max.tolist(),
-                strict=True,
-            )
+        # The per-joint constants of step(), one row each, for the compiled kernel.
+        self._const = np.ascontiguousarray(
+            np.array([self.K, w, self._c, self._s, self._mean_c, self._mean_s, self.tau_max, self.speed_max])
         )
 
     def reset(self, q_sea: Vec) -> None:
@@ -76,27 +83,9 @@ class SeaBank:
             e(h) = e₀ cos ωh + (θ̇₀/ω) sin ωh        θ̇(h) = −e₀ ω sin ωh + θ̇₀ cos ωh
             τ_avg = u + K (e₀ mean(cos) + (θ̇₀/ω) mean(sin))
 
-        Computed per joint on floats (min/max keep NaN as np.minimum/np.maximum do).
+        Compiled (:func:`_sea_step`); a NaN torque stays NaN through the saturation.
         """
-        uc, tau_avg, theta, thetad = self._views
-        for i, ((K, w, c, s, mc, ms, tmax, ntmax, vmax, nvmax), u_in, qi, th, v0) in enumerate(
-            zip(
-                self._per_joint,
-                u.tolist(),
-                q_sea.tolist(),
-                self.theta.tolist(),  # read whole before the loop writes the new state
-                self.thetad.tolist(),
-                strict=True,
-            )
-        ):
-            ui = max(min(u_in, tmax), ntmax)  # NaN stays NaN (first argument)
-            teq = qi + ui / K
-            e0 = th - teq
-            vw = v0 / w
-            uc[i] = ui
-            tau_avg[i] = ui + K * (e0 * mc + vw * ms)
-            theta[i] = teq + (e0 * c + vw * s)
-            thetad[i] = max(min(-e0 * w * s + v0 * c, vmax), nvmax)
+        _sea_step(u, q_sea, self._const, self._u, self.tau_avg, self.theta, self.thetad)
         return self.tau_avg
 
     def spring_torque(self, q_sea: Vec, out: Vec | None = None) -> Vec:
