@@ -43,10 +43,115 @@ from numpy.typing import NDArray
 
 from exoapp.config import ControllerConfig, SeaConfig
 from exoapp.errors import ConfigError
+from exoapp.jit import njit
 from exoapp.robot.dynamics import Dynamics
 
 Vec = NDArray[np.float64]
 FRICTION_VELOCITIES = ("desired", "reference", "measured")  # ControllerConfig.friction_velocity
+
+
+# step()'s arithmetic in three compiled kernels, the same operations in the same order as the
+# numpy code they replaced. Between them stay numpy's calls that numba would compute differently
+# (np.tanh, the BLAS products) and pinocchio's M, C, g (exoapp.jit).
+_V = "f8[::1]"  # the controller's own buffers
+_A = "f8[:]"  # the caller's vectors (any stride)
+
+
+@njit(f"void({_A}, {_A}, {_A}, {_A}, {_A}, {_A}, f8, {_V}, {_V}, f8, f8, {_V}, {_V}, {_V}, {_V}, {_V})")
+def _reference_velocity(
+    q,
+    qd,
+    tau_e,
+    q_d,
+    qd_d,
+    qdd_d,
+    w,
+    KdCd,
+    C_d,
+    rate_alpha,
+    rate_scale,
+    lp,
+    qd_r,
+    z,
+    qdd_r,
+    dtau,
+):
+    """q̇_r (44), z (43) and q̈_r with C_d⁻¹τ̇_e/w from the low-passed τ_e (if rate_alpha > 0)."""
+    for i in range(5):
+        v = qd_d[i] - KdCd[i] * (q[i] - q_d[i])
+        v += tau_e[i] / (C_d[i] * w)
+        qd_r[i] = v
+        z[i] = qd[i] - v
+        a = qdd_d[i] - KdCd[i] * (qd[i] - qd_d[i])
+        if rate_alpha > 0.0:
+            d = (tau_e[i] - lp[i]) * rate_alpha  # the low-pass step, Δτ_lp this tick
+            lp[i] += d
+            d = d * rate_scale / C_d[i]
+            dtau[i] = d
+            a += d
+        qdd_r[i] = a
+
+
+@njit(f"void({_V}, {_V}, {_A}, {_A}, {_V}, {_V}, f8, {_A}, f8, f8[:, ::1], {_V}, {_V}, b1)")
+def _sliding_terms(
+    u_s,
+    Cqr,
+    g,
+    tau_e,
+    K_z,
+    z,
+    z_boundary,
+    v,
+    v_eps,
+    zeta,
+    tau_f,
+    v_arg,
+    friction,
+):
+    """u_s = Mq̈_r (in) + Cq̇_r + g − τ_e − K_z z; Cqr becomes z/φ and v_arg v/v_ε for np.tanh,
+    tau_f the magnitude ā + |v|(b̄ + c̄|v|) of Y(v)ζ̂ (joints 3-5 of v)."""
+    for i in range(5):
+        x = u_s[i] + Cqr[i]
+        x += g[i]
+        x -= tau_e[i]
+        x -= K_z[i] * z[i]
+        u_s[i] = x
+        Cqr[i] = z[i] / z_boundary
+    if friction:
+        for i in range(3):
+            vi = v[2 + i]
+            av = abs(vi)
+            tau_f[i] = (zeta[2, i] * av + zeta[1, i]) * av + zeta[0, i]
+            v_arg[i] = vi / v_eps
+
+
+@njit(f"void({_V}, {_V}, f8, {_V}, {_V}, b1, {_V}, {_A}, {_A}, {_V}, {_V})")
+def _command(
+    u_s,
+    sat,
+    k_g,
+    tau_f,
+    sgn,
+    friction,
+    neg_K_v,
+    thetad,
+    qd,
+    u_f,
+    u,
+):
+    """u_s −= k_g sat, + S₂ᵀY(v)ζ̂ (39) in (45); u_f (4); u = u_s + S₂ᵀu_f (3)."""
+    for i in range(5):
+        u_s[i] -= sat[i] * k_g
+    if friction:
+        for i in range(3):
+            tau_f[i] *= sgn[i]
+            u_s[2 + i] += tau_f[i]
+    for i in range(5):
+        u[i] = u_s[i]
+    for i in range(3):
+        f = neg_K_v[i] * (thetad[i] - qd[2 + i])
+        u_f[i] = f
+        u[2 + i] += f
 
 
 def weighting(s: float, cfg: ControllerConfig) -> float:
@@ -156,13 +261,14 @@ class ImpedanceController:
         self._lp_ready = False
         # Scratch for step(): every operation writes into these (an allocation per numpy call on
         # a 5-vector costs about as much as the arithmetic).
-        self._e = np.zeros(5)
         self._t5 = np.zeros(5)
         self._MB = np.zeros((5, 5))
         self._t3 = np.zeros(3)
         self._neg_K_v = -self.K_v
-        self._u_s_sea = self.u_s[2:]  # views, made once
-        self._u_sea = self.u[2:]
+        # ζ̂ rows ā, b̄, c̄ for the kernels (zeros without a friction model)
+        fr = self.friction
+        zeta = [fr.abar, fr.bbar, fr.cbar] if fr is not None else np.zeros((3, 3))
+        self._zeta = np.array(zeta, dtype=float)
 
     def step(
         self, q: Vec, qd: Vec, thetad: Vec, tau_e: Vec, q_d: Vec, qd_d: Vec, qdd_d: Vec, s: float = 0.0
@@ -174,53 +280,35 @@ class ImpedanceController:
         """
         cfg = self.cfg
         w = self.w = weighting(s, cfg)
-        e, t5 = self._e, self._t5
-        qd_r, qdd_r, z, u_s = self.qd_r, self.qdd_r, self.z, self.u_s
-        np.subtract(q, q_d, out=e)
-        np.multiply(self.KdCd, e, out=t5)
-        np.subtract(qd_d, t5, out=qd_r)
-        np.multiply(self.C_d, w, out=t5)
-        np.divide(tau_e, t5, out=t5)
-        qd_r += t5  # (44)
-        np.subtract(qd, qd_r, out=z)  # (43)
-        np.subtract(qd, qd_d, out=e)  # ė
-        np.multiply(self.KdCd, e, out=t5)
-        np.subtract(qdd_d, t5, out=qdd_r)
-        if self._rate_alpha > 0.0:  # + C_d⁻¹ τ̇_e / w, τ̇_e from the low-passed τ_e
-            lp, dtau = self._tau_lp, self._dtau
-            if not self._lp_ready:
-                lp[:] = tau_e
-                self._lp_ready = True
-            np.subtract(tau_e, lp, out=dtau)
-            dtau *= self._rate_alpha  # the low-pass step, i.e. Δτ_lp this tick
-            lp += dtau
-            dtau *= 1.0 / (self._dt * w)
-            dtau /= self.C_d
-            qdd_r += dtau
+        t5, qd_r, qdd_r, z, u_s = self._t5, self.qd_r, self.qdd_r, self.z, self.u_s
+        alpha = self._rate_alpha
+        if alpha > 0.0 and not self._lp_ready:
+            self._tau_lp[:] = tau_e
+            self._lp_ready = True
+        _reference_velocity(
+            q, qd, tau_e, q_d, qd_d, qdd_d, w, self.KdCd, self.C_d, alpha,
+            1.0 / (self._dt * w) if alpha > 0.0 else 0.0,
+            self._tau_lp, qd_r, z, qdd_r, self._dtau,
+        )  # fmt: skip
         dyn = self.dyn
         M = dyn.mass_matrix(q)
         C = dyn.coriolis_matrix(q, qd)
         g = dyn.gravity(q)
         MB = self._MB
         np.add(M, self.Bbar, out=MB)
-        np.matmul(MB, qdd_r, out=u_s)
-        np.matmul(C, qd_r, out=t5)
-        u_s += t5
-        u_s += g
-        u_s -= tau_e
-        np.multiply(self.K_z, z, out=t5)
-        u_s -= t5
-        np.divide(z, cfg.z_boundary, out=t5)
-        np.tanh(t5, out=t5)
-        t5 *= cfg.k_g
-        u_s -= t5
-        if self.friction is not None:
-            v = (qd_d, qd_r, qd)[self._friction_v]  # ``controller.friction_velocity``
-            self._u_s_sea += self.friction.torque(v[2:], self.tau_f_hat)  # (39) in (45)
-        t3 = self._t3
-        np.subtract(thetad, qd[2:], out=t3)
-        np.multiply(self._neg_K_v, t3, out=self.u_f)  # (4)
-        u = self.u
-        u[:] = u_s
-        self._u_sea += self.u_f
+        MB.dot(qdd_r, out=u_s)  # the BLAS gemv np.matmul calls, for 0.6 µs instead of 1.6
+        C.dot(qd_r, out=t5)
+        fr = self.friction
+        v = (qd_d, qd_r, qd)[self._friction_v]  # ``controller.friction_velocity``
+        sgn = self._t3
+        _sliding_terms(
+            u_s, t5, g, tau_e, self.K_z, z, cfg.z_boundary, v,
+            fr.v_eps if fr is not None else 1.0, self._zeta, self.tau_f_hat, sgn, fr is not None,
+        )  # fmt: skip
+        np.tanh(t5, out=t5)  # sat(z/φ), boundary layer
+        if fr is not None:
+            np.tanh(sgn, out=sgn)  # the smooth sign of Y(v)
+        _command(
+            u_s, t5, cfg.k_g, self.tau_f_hat, sgn, fr is not None, self._neg_K_v, thetad, qd, self.u_f, self.u
+        )
         return self.u

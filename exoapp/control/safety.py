@@ -25,13 +25,13 @@ import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from operator import sub as _sub
 
 import numpy as np
 from numpy.typing import NDArray
 
 from exoapp.backends.base import Command, DriveMode, Sensors
 from exoapp.config import AppConfig
+from exoapp.jit import njit
 from exoapp.robot.dynamics import Dynamics
 from exoapp.robot.limits import PAIR_LIMITS, PairLimit
 
@@ -119,6 +119,122 @@ class SafetyLimits:
         )
 
 
+# What _screen found (its own bits, not Flag values).
+_K_NONFINITE, _K_STALE, _K_JUMP, _K_VELOCITY, _K_TAU_E = 1, 2, 4, 8, 16
+_A = "f8[:]"  # the caller's vectors (any stride)
+_V = "f8[::1]"  # the safety layer's own
+
+
+@njit(
+    f"Tuple((i8, f8))({_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_V}, b1, f8, {_V}, {_V},"
+    f" {_V}, {_V}, f8, {_V})"
+)
+def _screen(
+    q,
+    qd,
+    tau_e,
+    thetad,
+    u,
+    age_q,
+    age_theta,
+    age_tau_e,
+    q_prev,
+    have_prev,
+    jump,
+    qd_max,
+    tau_e_max,
+    soft_lo,
+    soft_hi,
+    stale_s,
+    qd_int,
+):
+    """Safety.apply's per-tick checks, compiled; returns the _K_ bits that fired and the least
+    distance inside the soft range (0 if not finite). Each check is the built-in form it
+    replaced, in its order: sums for finiteness (a NaN or inf anywhere makes one non-finite),
+    ``max()``'s comparisons for the oldest age (it passes over a NaN that is not first, so the
+    ages' sum catches one anywhere), and Σq̇ of the frozen-sensor window accumulates when finite.
+    """
+    sq = 0.0
+    for x in q:
+        sq += x
+    sqd = 0.0
+    for x in qd:
+        sqd += x
+    ste = 0.0
+    for x in tau_e:
+        ste += x
+    sth = 0.0
+    for x in thetad:
+        sth += x
+    su = 0.0
+    for x in u:
+        su += x
+    bits = 0
+    finite = math.isfinite(sq + sqd + ste + sth + su)
+    if not finite:
+        bits |= _K_NONFINITE
+    oldest = age_q[0]
+    total = 0.0
+    for ages in (age_q, age_theta, age_tau_e):
+        for x in ages:
+            if x > oldest:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+                oldest = x
+            total += x
+    if oldest > stale_s or math.isnan(total):
+        bits |= _K_STALE
+    if not finite:
+        return bits, 0.0
+    if have_prev:
+        d = 0.0
+        for i in range(5):
+            a = abs(q[i] - q_prev[i])
+            if i == 0 or a > d:
+                d = a
+        if d > jump:
+            bits |= _K_JUMP
+    for i in range(5):
+        qd_int[i] += qd[i]
+    over = abs(qd[0]) - qd_max[0]
+    for i in range(1, 5):
+        x = abs(qd[i]) - qd_max[i]
+        if x > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+            over = x
+    if over > 0.0:
+        bits |= _K_VELOCITY
+    over = abs(tau_e[0]) - tau_e_max[0]
+    for i in range(1, 5):
+        x = abs(tau_e[i]) - tau_e_max[i]
+        if x > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+            over = x
+    if over > 0.0:
+        bits |= _K_TAU_E
+    dmin = q[0] - soft_lo[0]
+    for i in range(1, 5):
+        x = q[i] - soft_lo[i]
+        if x < dmin:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+            dmin = x
+    for i in range(5):
+        x = soft_hi[i] - q[i]
+        if x < dmin:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+            dmin = x
+    return bits, dmin
+
+
+@njit(f"b1({_V}, {_V}, {_V})")
+def _within_torque_limit(out, tau_max, cmd_u):
+    """Copy out to cmd_u and say True if no |out| is beyond tau_max; else leave cmd_u."""
+    over = abs(out[0]) - tau_max[0]
+    for i in range(1, 5):
+        x = abs(out[i]) - tau_max[i]
+        if x > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+            over = x
+    if over > 0.0:
+        return False
+    for i in range(5):
+        cmd_u[i] = out[i]
+    return True
+
+
 class Safety:
     """Filters every command; call :meth:`apply` once per tick after the controller."""
 
@@ -150,14 +266,12 @@ class Safety:
         self._have_prev = False
         self._soft_lo = limits.q_min + limits.soft_margin
         self._soft_hi = limits.q_max - limits.soft_margin
-        # The per-joint limits as Python floats: the checks run on float lists (map over 5 values
-        # costs less than a numpy call each), with the same arithmetic as the numpy form.
-        self._qd_max_l = np.asarray(limits.qd_max, dtype=float).tolist()
-        self._tau_e_max_l = np.asarray(limits.tau_e_max, dtype=float).tolist()
-        self._tau_max_l = np.asarray(limits.tau_max, dtype=float).tolist()
-        self._soft_lo_l = self._soft_lo.tolist()
-        self._soft_hi_l = self._soft_hi.tolist()
-        self._q_prev_l: list[float] = [0.0] * 5
+        # The per-joint limits as contiguous float arrays, for the compiled checks.
+        self._qd_max = np.ascontiguousarray(limits.qd_max, dtype=float)
+        self._tau_e_max = np.ascontiguousarray(limits.tau_e_max, dtype=float)
+        self._tau_max = np.ascontiguousarray(limits.tau_max, dtype=float)
+        self._soft_lo = np.ascontiguousarray(self._soft_lo, dtype=float)
+        self._soft_hi = np.ascontiguousarray(self._soft_hi, dtype=float)
         self._tmp = np.zeros(5)  # scratch for the checks
         self._tmp2 = np.zeros(5)
         # margin_rad's constants per pair, so the tick computes it on plain floats (same operations)
@@ -214,8 +328,8 @@ class Safety:
     def apply(self, t: float, s: Sensors, u: Vec) -> Command:
         """Check the sensors and the controller's u; return the command to send.
 
-        Written for the 1 kHz path: flags are plain ints, each check runs on the vectors' float
-        lists (made once a tick), and the detailed message is built only when a check fires.
+        Written for the 1 kHz path: flags are plain ints, the checks are one compiled call
+        (:func:`_screen`), and the detailed message is built only when a check fires.
         """
         lim = self.lim
         cmd = self.cmd
@@ -228,25 +342,23 @@ class Safety:
         flags = 0
         q, qd, tau_e = s.q, s.qd, s.tau_e
         tmp = self._tmp
-        # The checks below read the 5-vectors as float lists, made once: on five values the
-        # built-ins cost a fraction of a numpy reduction each (a NaN or inf anywhere makes the
-        # sum non-finite).
-        q_i, qd_i, tau_e_i = q.tolist(), qd.tolist(), tau_e.tolist()
-        finite = math.isfinite(sum(q_i) + sum(qd_i) + sum(tau_e_i) + sum(s.thetad.tolist()) + sum(u.tolist()))
+        found, dmin = _screen(
+            q, qd, tau_e, s.thetad, u, s.age_q_s, s.age_theta_s, s.age_tau_e_s, self._q_prev,
+            self._have_prev, lim.jump, self._qd_max, self._tau_e_max, self._soft_lo, self._soft_hi,
+            lim.stale_s, self._qd_int,
+        )  # fmt: skip
+        finite = not found & _K_NONFINITE
         if not finite:
             flags |= F_NONFINITE
             self.request_stop("non-finite sensor value or command", Flag.NONFINITE)
-        ages = s.age_q_s.tolist() + s.age_theta_s.tolist() + s.age_tau_e_s.tolist()
-        stale = max(ages)
-        # max() passes over a NaN that is not first, so the sum catches one anywhere: data of
-        # unknown age is stale.
-        unknown = math.isnan(sum(ages))
-        if stale > lim.stale_s or unknown:
+        if found & _K_STALE:
+            ages = s.age_q_s.tolist() + s.age_theta_s.tolist() + s.age_tau_e_s.tolist()
+            unknown = math.isnan(sum(ages))
             flags |= F_STALE
             self.request_stop(
                 "sensor data of unknown age (NaN)"
                 if unknown
-                else f"sensor data {stale * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)",
+                else f"sensor data {max(ages) * 1e3:.1f} ms old (limit {lim.stale_s * 1e3:.0f} ms)",
                 Flag.STALE,
             )
         if s.faults:
@@ -257,8 +369,7 @@ class Safety:
             return self.apply(t, s, u)
         wall = self._wall
         if finite:
-            # max |q - q_prev| > jump
-            if self._have_prev and max(map(abs, map(_sub, q_i, self._q_prev_l))) > lim.jump:
+            if found & _K_JUMP:  # max |q - q_prev| > jump
                 j = int(np.argmax(np.abs(q - self._q_prev)))
                 flags |= F_IMPLAUSIBLE
                 self.request_stop(
@@ -267,12 +378,10 @@ class Safety:
                     Flag.IMPLAUSIBLE,
                 )
             self._q_prev[:] = q
-            self._q_prev_l = q_i
             self._have_prev = True
             # A frozen reading (fresh age, value stuck) shows as a position that does not follow
             # the integrated velocity: compare both over a window of FROZEN_WINDOW ticks.
-            acc = self._qd_int
-            acc += qd
+            acc = self._qd_int  # _screen added this tick's q̇
             self._frozen_k += 1
             if self._frozen_k >= FROZEN_WINDOW:
                 if self._frozen_ref_ok:
@@ -294,21 +403,20 @@ class Safety:
                 acc[:] = 0.0
                 self._frozen_k = 0
             # max(|q̇| - q̇_max) > 0, max(|τ_e| - τ_e_max) > 0
-            if max(map(_sub, map(abs, qd_i), self._qd_max_l)) > 0.0:
+            if found & _K_VELOCITY:
                 j = int(np.argmax(np.abs(qd) - lim.qd_max))
                 flags |= F_VELOCITY
                 self.request_stop(
                     f"joint {j + 1} velocity {qd[j]:.2f} rad/s beyond {lim.qd_max[j]:.2f}", Flag.VELOCITY
                 )
-            if max(map(_sub, map(abs, tau_e_i), self._tau_e_max_l)) > 0.0:
+            if found & _K_TAU_E:
                 j = int(np.argmax(np.abs(tau_e) - lim.tau_e_max))
                 flags |= F_TAU_E
                 self.request_stop(
                     f"interaction torque {tau_e[j]:.1f} N·m on joint {j + 1} beyond {lim.tau_e_max[j]:.1f}",
                     Flag.TAU_E,
                 )
-            # Distance inside the soft range; negative means inside the margin (or beyond).
-            dmin = min(*map(_sub, q_i, self._soft_lo_l), *map(_sub, self._soft_hi_l, q_i))
+            # dmin: the distance inside the soft range; negative means inside the margin (or beyond).
             if dmin < 0.0:
                 np.minimum(
                     np.subtract(q, self._soft_lo, out=tmp),
@@ -333,6 +441,7 @@ class Safety:
                 wall[:] = 0.0
             self._wall_on = dmin < 0.0
             # Joint-pair (self-collision) limits: the same wall along the half-plane's normal.
+            q_i = q.tolist()
             for pl, i, j, a, b, c_rad, norm in self._pairs:
                 m = -(a * q_i[i] + b * q_i[j] - c_rad) / norm  # pl.margin_rad(q), on floats
                 if m < lim.soft_margin:
@@ -388,12 +497,10 @@ class Safety:
                 np.multiply(hold, self._release, out=out)
         if not finite and not math.isfinite(float(_sum(out))):
             out[:] = 0.0
-        if max(map(_sub, map(abs, out.tolist()), self._tau_max_l)) > 0.0:
+        if not _within_torque_limit(out, self._tau_max, cmd.u):
             flags |= F_TORQUE_SAT
             self._raise(Flag.TORQUE_SAT, "command saturated at the torque limit")
             np.clip(out, -lim.tau_max, lim.tau_max, out=cmd.u)
-        else:
-            cmd.u[:] = out
         if flags & F_ROM_SOFT:
             self._raise(Flag.ROM_SOFT, "range-of-motion soft margin reached")
         state = self.state
