@@ -72,25 +72,26 @@ class TickRecord:
         self.tau_s, self.tau_j, self.tau_e, self.q_h = v["tau_s"], v["tau_j"], v["tau_e"], v["q_h"]
         self.q_r, self.q_d, self.qd_d, self.z, self.u = v["q_r"], v["q_d"], v["qd_d"], v["z"], v["u"]
         self.q_h[:] = np.nan
+        # The compiled copies (imported here: readers of the schema above need no compiler).
+        from exoapp.runtime.record_kernels import copy_command, copy_sensors
+
+        self._copy_sensors, self._copy_command = copy_sensors, copy_command
 
     def record_sensors(self, s: Sensors) -> None:
         """Copy what the tick saw (call before ``backend.write`` refreshes the sensors in place)."""
-        self.q[:] = s.q
-        self.qd[:] = s.qd
-        self.theta[:] = s.theta
-        self.thetad[:] = s.thetad
-        self.tau_s[:] = s.tau_s
-        self.tau_j[:] = s.tau_j
-        self.tau_e[:] = s.tau_e
-        self.q_h[:] = s.q_h
+        self._copy_sensors(self.row, s.q, s.qd, s.theta, s.thetad, s.tau_s, s.tau_j, s.tau_e, s.q_h)
 
     def record_command(self, ref: Reference, z: NDArray[np.float64], u: NDArray[np.float64] | float) -> None:
-        """Copy the reference, the impedance vector and the command that left."""
-        self.q_r[:] = ref.q_r
-        self.q_d[:] = ref.q_d
-        self.qd_d[:] = ref.qd_d
-        self.z[:] = z
-        self.u[:] = u
+        """Copy the reference, the impedance vector and the command that left (u: a 5-vector,
+        or one value for all five)."""
+        if isinstance(u, np.ndarray):
+            self._copy_command(self.row, ref.q_r, ref.q_d, ref.qd_d, z, u)
+        else:
+            self.q_r[:] = ref.q_r
+            self.q_d[:] = ref.q_d
+            self.qd_d[:] = ref.qd_d
+            self.z[:] = z
+            self.u[:] = u
 
     def set(self, group: str, value: float) -> None:
         """Set a scalar column (t, tick, w, ...)."""

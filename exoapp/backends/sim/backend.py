@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from exoapp.backends.base import Command, DriveMode, Sensors
 from exoapp.backends.sim._pybullet import p
-from exoapp.backends.sim.sea import SeaBank
+from exoapp.backends.sim.sea import SeaBank, _sea_step
 from exoapp.config import AppConfig
 from exoapp.errors import BackendError
 from exoapp.jit import njit
@@ -36,6 +36,22 @@ from exoapp.robot.urdf import ACTIVE_JOINTS, generate_urdf, validate_urdf
 
 Vec = NDArray[np.float64]
 _NOISE_BLOCK = 128  # ticks of sensor noise drawn at once (SimBackend._measure)
+
+
+@njit("void(f8[:], f8[::1], f8[:, ::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])")
+def _drive(u, tau_max, sea_const, q_sea, sea_u, sea_tau, theta, thetad, tau):
+    """The link torques before the patient's: joints 1-2 the command saturated at ±tau_max (a
+    NaN stays NaN, as through np.minimum), joints 3-5 the SEAs' mean spring torque over the step."""
+    for i in range(2):
+        x = u[i]
+        if x > tau_max[i]:
+            x = tau_max[i]
+        elif x < -tau_max[i]:
+            x = -tau_max[i]
+        tau[i] = x
+    _sea_step(u[2:], q_sea, sea_const, sea_u, sea_tau, theta, thetad)
+    for i in range(3):
+        tau[2 + i] = sea_tau[i]
 
 
 @njit("void(f8[::1], f8[::1], f8[::1], f8[:, ::1], f8[::1])")
@@ -189,8 +205,7 @@ class SimBackend:
         # Views and scratch for _step/_measure, made once: each slice or temporary costs ~0.2-1 µs
         # and the step runs `substeps` times a tick.
         self._h = self.dt_s / self.substeps
-        self._tau_max2, self._neg_tau_max2 = self.tau_max[:2], -self.tau_max[:2]
-        self._tau12, self._tau_sea = self._tau[:2], self._tau[2:]
+        self._tau_max2 = np.ascontiguousarray(self.tau_max[:2], dtype=float)
         self._q_sea, self._qd_sea = self.q[2:], self.qd[2:]
         self._spring = np.zeros(3)
         # _step stores PyBullet's floats through memoryviews of the state arrays (an item store
@@ -303,10 +318,8 @@ class SimBackend:
                 u5[2:] = -2.0 * self.sea.thetad
         else:
             u5 = u
-        tau12 = self._tau12
-        np.minimum(u5[:2], self._tau_max2, out=tau12)
-        np.maximum(tau12, self._neg_tau_max2, out=tau12)
-        self._tau_sea[:] = self.sea.step(u5[2:], self._q_sea)
+        sea = self.sea
+        _drive(u5, self._tau_max2, sea._const, self._q_sea, sea._u, sea.tau_avg, sea.theta, sea.thetad, tau)
         self.world.interaction_torque(self.t, q, qd, self.tau_e_true)
         # τ += τ_e; friction_magnitude(qd[2:], a, b, c, d) = a + b·exp(−c|q̇|) + d|q̇| with the
         # same operations in the same order (math.exp is libm's, as np.exp's result is here).
