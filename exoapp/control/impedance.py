@@ -253,6 +253,7 @@ class ImpedanceController:
         self.u_f = np.zeros(3)
         self.tau_f_hat = np.zeros(3)
         self.w = weighting(0.0, cfg)
+        self._w_s = 0.0  # the score self.w was computed for (the score changes at the detector's rate)
         self._dt = dt_s
         fc = cfg.tau_e_rate_cutoff_hz
         self._rate_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * dt_s) if fc > 0 else 0.0
@@ -279,7 +280,10 @@ class ImpedanceController:
         buffers (``out=``) for the 1 kHz path.
         """
         cfg = self.cfg
-        w = self.w = weighting(s, cfg)
+        if s != self._w_s:  # a NaN score is never equal: recomputed (NaN) every tick
+            self.w = weighting(s, cfg)
+            self._w_s = s
+        w = self.w
         t5, qd_r, qdd_r, z, u_s = self._t5, self.qd_r, self.qdd_r, self.z, self.u_s
         alpha = self._rate_alpha
         if alpha > 0.0 and not self._lp_ready:

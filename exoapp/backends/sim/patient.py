@@ -49,6 +49,7 @@ from numpy.typing import NDArray
 from exoapp.config import TABLE3_Q_MAX_DEG, TABLE3_Q_MIN_DEG, param
 from exoapp.config import to_dict as _cfg_to_dict
 from exoapp.errors import ConfigError
+from exoapp.jit import njit
 from exoapp.robot.dynamics import Dynamics
 from exoapp.robot.urdf import Body, generate_urdf
 
@@ -331,7 +332,14 @@ EVENT_KINDS: dict[str, type[Any]] = {
 
 def any_active(events: Sequence[EventConfig], t: float) -> bool:
     """The anomaly label at time t: any event active."""
-    return any(e.start_s <= t < e.end_s for e in events)
+    return bool(events) and any(e.start_s <= t < e.end_s for e in events)
+
+
+@njit("void(f8[::1], f8[::1], f8[::1], f8[:], f8[::1], f8[:], f8[:])")
+def _follow_intention(K, D, q_int, q, qd_int, qd, tau):
+    """τ = K(q_int − q) + (q̇_int − q̇)D: the arm's pull towards what the person intends."""
+    for i in range(K.size):
+        tau[i] = K[i] * (q_int[i] - q[i]) + (qd_int[i] - qd[i]) * D[i]
 
 
 def envelope(t: float, start: float, end: float, ramp_in: float, ramp_out: float) -> tuple[float, float]:
@@ -474,11 +482,7 @@ class Patient:
             return tau
         qi, qdi, e = self.q_int, self.qd_int, self._e
         self.motion.at(t, qi, qdi)
-        np.subtract(qi, q, out=e)
-        np.multiply(self._K, e, out=tau)
-        np.subtract(qdi, qd, out=e)
-        e *= self._D
-        tau += e
+        _follow_intention(self._K, self._D, qi, q, qdi, qd, tau)
         for ev in self._drive_events:
             if ev.start <= t < ev.end:
                 self._apply_drive(ev, t, q, qd, tau)
