@@ -395,3 +395,42 @@ if os.environ.get("EXOAPP_BENCH"):  # pragma: no cover - a measurement, not a te
                 f"rerun={rerun}: write_batch(500 rows) median {1e3 * np.median(times[2:]):.2f} "
                 f"ms, max {1e3 * np.max(times[2:]):.2f} ms"
             )
+
+
+def test_shared_ring_keeps_order_across_wraparound_and_counts_drops() -> None:
+    """The control process's ring into the recorder: rows come out in order across the wrap,
+    a full ring refuses (and counts) a row instead of overwriting one not yet drained."""
+    from exoapp.runtime.recorder_proc import SharedRing
+
+    from multiprocessing import resource_tracker
+
+    producer = SharedRing(4, 3)
+    consumer = SharedRing(4, 3, name=producer.name)
+    # The consumer unregisters the block from this process's resource tracker (in the recorder
+    # it is another process's); here that is the owner's own registration, so restore it.
+    resource_tracker.register(producer.shm._name, "shared_memory")
+    try:
+        out = []
+        k = 0
+        for burst in (3, 4, 2, 4):
+            for _ in range(burst):
+                assert producer.push(np.full(3, float(k)))
+                k += 1
+            assert producer.free() == 4 - burst
+            out.append(consumer.drain())
+            assert producer.free() == 4
+        for _ in range(4):
+            producer.push(np.full(3, float(k)))
+            k += 1
+        assert producer.free() == 0
+        assert not producer.push(np.full(3, -1.0))
+        assert producer.dropped == 1
+        out.append(consumer.drain(max_rows=2))
+        assert producer.free() == 2
+        out.append(consumer.drain())
+        rows = np.concatenate(out)
+        np.testing.assert_array_equal(rows[:, 0], np.arange(k, dtype=float))
+        np.testing.assert_array_equal(rows[:, 2], np.arange(k, dtype=float))
+    finally:
+        consumer.close()
+        producer.close()

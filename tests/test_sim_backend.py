@@ -17,11 +17,11 @@ def test_sensor_noise_drawn_in_blocks_is_the_per_tick_draw() -> None:
         ref = np.random.default_rng(seed)
         # reset() measured once already: that tick's noise is the first draw.
         expected = [ref.standard_normal(27) * sim._sigma]
-        got = [sim._noise.copy()]
+        got = [sim._noise_rows[sim._noise_next - 1].copy()]
         cmd = Command()
         for _ in range(2 * _NOISE_BLOCK + 5):
             sim.write(cmd)
             expected.append(ref.standard_normal(27) * sim._sigma)
-            got.append(sim._noise.copy())
+            got.append(sim._noise_rows[sim._noise_next - 1].copy())
     assert np.array_equal(np.array(got), np.array(expected))
     assert np.unique(np.array(got)[:, 0]).size == len(got)  # every tick its own row

@@ -77,21 +77,26 @@ class SharedRing:
         if self.owner:
             self.ctr[:] = 0
         self.dropped = 0
+        # The producer's side reads and stores the counters through a memoryview (a Python int
+        # per access, a third of numpy's item access) and keeps its own head: it is its only writer.
+        self._ctr_mv = memoryview(self.ctr)
+        self._head = int(self.ctr[0])
 
     @property
     def name(self) -> str:
         return self.shm.name
 
     def free(self) -> int:
-        return self.capacity - int(self.ctr[0] - self.ctr[1])
+        """Rows the producer may push before the ring is full."""
+        return self.capacity - (self._head - self._ctr_mv[1])
 
     def push(self, row: NDArray[np.float64]) -> bool:
-        head = int(self.ctr[0])
-        if head - int(self.ctr[1]) >= self.capacity:
+        head = self._head
+        if head - self._ctr_mv[1] >= self.capacity:
             self.dropped += 1
             return False
         self.data[head % self.capacity] = row
-        self.ctr[0] = head + 1
+        self._ctr_mv[0] = self._head = head + 1  # the row is written before head moves past it
         return True
 
     def drain(self, max_rows: int | None = None) -> NDArray[np.float64]:
@@ -110,6 +115,7 @@ class SharedRing:
 
     def close(self) -> None:
         # Views must go before the buffer can be released.
+        self._ctr_mv.release()
         del self.ctr, self.data
         self.shm.close()
         if self.owner:

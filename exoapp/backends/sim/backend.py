@@ -66,8 +66,8 @@ def _joint_torque(tau, tau_e, qd_sea, fric, fr):
 
 
 @njit(
-    "void(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1],"
-    " f8, f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])"
+    "void(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[:, ::1], i8,"
+    " f8[::1], f8, f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])"
 )
 def _sense(
     q,
@@ -78,7 +78,8 @@ def _sense(
     tau_f,
     tau_e,
     bias,
-    noise,
+    noise_rows,
+    row,
     K,
     quant,
     s_q,
@@ -90,22 +91,24 @@ def _sense(
     s_tau_e,
     spring,
 ):
-    """The sensor snapshot from the true state, noise (rows of _measure's block: q, q̇, θ, θ̇,
-    τ_s, τ_j, τ_e) and quantization; the operations and order of the numpy code it replaced."""
+    """The sensor snapshot from the true state, the noise of row ``row`` of _measure's block
+    (columns q, q̇, θ, θ̇, τ_s, τ_j, τ_e) and quantization; the operations and order of the numpy
+    code it replaced."""
+    n = noise_rows[row]
     for i in range(5):
-        x = q[i] + noise[i]
+        x = q[i] + n[i]
         if quant > 0:
             x = np.rint(x / quant) * quant  # ndarray.round: half to even
         s_q[i] = x
-        s_qd[i] = qd[i] + noise[5 + i]
-        s_tau_e[i] = (tau_e[i] + bias[i]) + noise[22 + i]
+        s_qd[i] = qd[i] + n[5 + i]
+        s_tau_e[i] = (tau_e[i] + bias[i]) + n[22 + i]
     for i in range(3):
-        s_theta[i] = theta[i] + noise[10 + i]
-        s_thetad[i] = thetad[i] + noise[13 + i]
+        s_theta[i] = theta[i] + n[10 + i]
+        s_thetad[i] = thetad[i] + n[13 + i]
         sp = (theta[i] - q_sea[i]) * K[i]  # spring torque K(θ − q)
         spring[i] = sp
-        s_tau_s[i] = sp + noise[16 + i]
-        s_tau_j[i] = (sp + tau_f[i]) + noise[19 + i]
+        s_tau_s[i] = sp + n[16 + i]
+        s_tau_j[i] = (sp + tau_f[i]) + n[19 + i]
 
 
 class World(Protocol):
@@ -211,7 +214,6 @@ class SimBackend:
         # _step stores PyBullet's floats through memoryviews of the state arrays (an item store
         # costs a tenth of assigning a list to a slice); the arrays are never rebound.
         self._state_views = (memoryview(self.q), memoryview(self.qd), memoryview(self.tau_f_true))
-        self._noise = np.zeros(27)
         # The noise is drawn _NOISE_BLOCK ticks at a time and scaled once: the generator fills an
         # array with the same values, in the same order, as one call a tick, but a call costs
         # 1.5 µs in isolation and 4-10 µs inside the session's tick (it releases the GIL and its
@@ -358,13 +360,12 @@ class SimBackend:
             self.rng.standard_normal(out=rows)
             rows *= self._sigma
             i = 0
-        self._noise[:] = rows[i]
         self._noise_next = i + 1
         s.t_s = self.t
         sea = self.sea
         _sense(
             self.q, self.qd, sea.theta, sea.thetad, self._q_sea, self.tau_f_true, self.tau_e_true,
-            self._tau_e_bias, self._noise, sea.K, self._quant,
+            self._tau_e_bias, rows, i, sea.K, self._quant,
             s.q, s.qd, s.theta, s.thetad, s.tau_s, s.tau_j, s.tau_e, self._spring,
         )  # fmt: skip
         s.age_q_h_s = self.world.healthy_side(self.t, s.q_h)
