@@ -239,3 +239,56 @@ def test_sensor_data_of_unknown_age_is_stale(field: str, index: int) -> None:
     assert safety.flags & Flag.STALE
     assert safety.state == State.STOPPING
     assert ("safety.stale", "sensor data of unknown age (NaN)") in events
+
+
+def test_compiled_checks_match_a_plain_numpy_reading_of_them() -> None:
+    """_screen (the per-tick checks, compiled) against the checks written plainly in numpy, on
+    random sensor values with NaN, inf, old and NaN ages, jumps and pairs near their limits."""
+    from exoapp.config import AppConfig
+    from exoapp.control import safety as sf
+
+    cfg = AppConfig()
+    lim = sf.SafetyLimits.from_config(cfg)
+    pairs = [(p.i, p.j, p.a, p.b, math.radians(p.c_deg), math.hypot(p.a, p.b)) for p in lim.pairs]
+    pair_ij = np.array([p[:2] for p in pairs], dtype=np.int64).reshape(-1, 2)
+    pair_abcn = np.array([p[2:] for p in pairs], dtype=float).reshape(-1, 4)
+    soft_lo = np.ascontiguousarray(lim.q_min + lim.soft_margin)
+    soft_hi = np.ascontiguousarray(lim.q_max - lim.soft_margin)
+    qd_max, tau_e_max = np.ascontiguousarray(lim.qd_max, float), np.ascontiguousarray(lim.tau_e_max, float)
+    rng = np.random.default_rng(7)
+    seen = 0
+    for _ in range(4000):
+        q = rng.uniform(lim.q_min - 0.1, lim.q_max + 0.1)
+        qd, tau_e = rng.normal(0, 1.5, 5), rng.normal(0, 10, 5)
+        thd, u = rng.normal(0, 1, 3), rng.normal(0, 20, 5)
+        ages = [rng.exponential(0.004, n) for n in (5, 3, 5)]
+        q_prev = q + rng.normal(0, 0.05, 5)
+        for x in (q, qd, tau_e, thd, u, *ages):
+            if rng.random() < 0.03:
+                x[rng.integers(x.size)] = rng.choice([np.nan, np.inf, -np.inf])
+        have_prev = bool(rng.random() < 0.9)
+        acc = np.zeros(5)
+        found, dmin = sf._screen(
+            q, qd, tau_e, thd, u, *ages, q_prev, have_prev, lim.jump, qd_max, tau_e_max,
+            soft_lo, soft_hi, lim.stale_s, acc, pair_ij, pair_abcn, lim.soft_margin,
+        )  # fmt: skip
+        finite = all(np.isfinite(x).all() for x in (q, qd, tau_e, thd, u))
+        all_ages = np.concatenate(ages)
+        stale = bool(np.isnan(all_ages).any() or np.nanmax(all_ages) > lim.stale_s)
+        expect = (0 if finite else sf._K_NONFINITE) | (sf._K_STALE if stale else 0)
+        if finite:
+            if have_prev and np.abs(q - q_prev).max() > lim.jump:
+                expect |= sf._K_JUMP
+            if (np.abs(qd) - qd_max).max() > 0:
+                expect |= sf._K_VELOCITY
+            if (np.abs(tau_e) - tau_e_max).max() > 0:
+                expect |= sf._K_TAU_E
+            if any(-(a * q[i] + b * q[j] - c) / n < lim.soft_margin for i, j, a, b, c, n in pairs):
+                expect |= sf._K_PAIR
+            assert dmin == min((q - soft_lo).min(), (soft_hi - q).min())
+            np.testing.assert_array_equal(acc, qd)
+        else:
+            np.testing.assert_array_equal(acc, 0.0)
+        assert found == expect
+        seen |= found
+    assert seen == 63  # every check fired somewhere

@@ -120,14 +120,14 @@ class SafetyLimits:
 
 
 # What _screen found (its own bits, not Flag values).
-_K_NONFINITE, _K_STALE, _K_JUMP, _K_VELOCITY, _K_TAU_E = 1, 2, 4, 8, 16
+_K_NONFINITE, _K_STALE, _K_JUMP, _K_VELOCITY, _K_TAU_E, _K_PAIR = 1, 2, 4, 8, 16, 32
 _A = "f8[:]"  # the caller's vectors (any stride)
 _V = "f8[::1]"  # the safety layer's own
 
 
 @njit(
     f"Tuple((i8, f8))({_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_V}, b1, f8, {_V}, {_V},"
-    f" {_V}, {_V}, f8, {_V})"
+    f" {_V}, {_V}, f8, {_V}, i8[:, ::1], f8[:, ::1], f8)"
 )
 def _screen(
     q,
@@ -147,12 +147,17 @@ def _screen(
     soft_hi,
     stale_s,
     qd_int,
+    pair_ij,
+    pair_abcn,
+    soft_margin,
 ):
     """Safety.apply's per-tick checks, compiled; returns the _K_ bits that fired and the least
     distance inside the soft range (0 if not finite). Each check is the built-in form it
     replaced, in its order: sums for finiteness (a NaN or inf anywhere makes one non-finite),
     ``max()``'s comparisons for the oldest age (it passes over a NaN that is not first, so the
     ages' sum catches one anywhere), and Σq̇ of the frozen-sensor window accumulates when finite.
+    _K_PAIR: a joint pair's margin (pair_ij rows i, j; pair_abcn rows a, b, c (rad), √(a²+b²))
+    is inside the soft margin, so Safety.apply's own loop builds that pair's wall.
     """
     sq = 0.0
     for x in q:
@@ -217,12 +222,20 @@ def _screen(
         x = soft_hi[i] - q[i]
         if x < dmin:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
             dmin = x
+    for k in range(pair_ij.shape[0]):
+        a, b, c, norm = pair_abcn[k, 0], pair_abcn[k, 1], pair_abcn[k, 2], pair_abcn[k, 3]
+        if -(a * q[pair_ij[k, 0]] + b * q[pair_ij[k, 1]] - c) / norm < soft_margin:
+            bits |= _K_PAIR
     return bits, dmin
 
 
-@njit(f"b1({_V}, {_V}, {_V})")
-def _within_torque_limit(out, tau_max, cmd_u):
-    """Copy out to cmd_u and say True if no |out| is beyond tau_max; else leave cmd_u."""
+@njit(f"b1({_A}, {_V}, b1, {_V}, {_V}, {_V})")
+def _within_torque_limit(u, wall, add, out, tau_max, cmd_u):
+    """With ``add``, out = u + wall first. Copy out to cmd_u and say True if no |out| is beyond
+    tau_max; else leave cmd_u."""
+    if add:
+        for i in range(5):
+            out[i] = u[i] + wall[i]
     over = abs(out[0]) - tau_max[0]
     for i in range(1, 5):
         x = abs(out[i]) - tau_max[i]
@@ -279,6 +292,9 @@ class Safety:
             (pl, pl.i, pl.j, pl.a, pl.b, math.radians(pl.c_deg), math.hypot(pl.a, pl.b))
             for pl in limits.pairs
         ]
+        # ... and as arrays for _screen: rows (i, j) and (a, b, c, norm)
+        self._pair_ij = np.array([p[1:3] for p in self._pairs], dtype=np.int64).reshape(-1, 2)
+        self._pair_abcn = np.array([p[3:] for p in self._pairs], dtype=float).reshape(-1, 4)
         self.cmd = Command()
 
     # -------------------------------------------------------------- requests
@@ -345,7 +361,7 @@ class Safety:
         found, dmin = _screen(
             q, qd, tau_e, s.thetad, u, s.age_q_s, s.age_theta_s, s.age_tau_e_s, self._q_prev,
             self._have_prev, lim.jump, self._qd_max, self._tau_e_max, self._soft_lo, self._soft_hi,
-            lim.stale_s, self._qd_int,
+            lim.stale_s, self._qd_int, self._pair_ij, self._pair_abcn, lim.soft_margin,
         )  # fmt: skip
         finite = not found & _K_NONFINITE
         if not finite:
@@ -441,30 +457,30 @@ class Safety:
                 wall[:] = 0.0
             self._wall_on = dmin < 0.0
             # Joint-pair (self-collision) limits: the same wall along the half-plane's normal.
-            q_i = q.tolist()
-            for pl, i, j, a, b, c_rad, norm in self._pairs:
-                m = -(a * q_i[i] + b * q_i[j] - c_rad) / norm  # pl.margin_rad(q), on floats
-                if m < lim.soft_margin:
-                    if m < -lim.rom_tolerance:
-                        flags |= F_COLLISION
-                        self.request_stop(
-                            f"{pl.name}: joints {pl.i + 1} and {pl.j + 1} at "
-                            f"{math.degrees(q[pl.i]):.1f}, {math.degrees(q[pl.j]):.1f} deg",
-                            Flag.COLLISION,
-                        )
-                    n = pl.normal
-                    vn = float(n @ qd)
-                    push = lim.wall_K * (lim.soft_margin - m) + (lim.wall_D * vn if vn > 0 else 0.0)
-                    wall -= push * n
-                    self._wall_on = True
-                    flags |= F_ROM_SOFT
+            if found & _K_PAIR:  # _screen found a pair inside its margin
+                q_i = q.tolist()
+                for pl, i, j, a, b, c_rad, norm in self._pairs:
+                    m = -(a * q_i[i] + b * q_i[j] - c_rad) / norm  # pl.margin_rad(q), on floats
+                    if m < lim.soft_margin:
+                        if m < -lim.rom_tolerance:
+                            flags |= F_COLLISION
+                            self.request_stop(
+                                f"{pl.name}: joints {pl.i + 1} and {pl.j + 1} at "
+                                f"{math.degrees(q[pl.i]):.1f}, {math.degrees(q[pl.j]):.1f} deg",
+                                Flag.COLLISION,
+                            )
+                        n = pl.normal
+                        vn = float(n @ qd)
+                        push = lim.wall_K * (lim.soft_margin - m) + (lim.wall_D * vn if vn > 0 else 0.0)
+                        wall -= push * n
+                        self._wall_on = True
+                        flags |= F_ROM_SOFT
         else:
             wall[:] = 0.0
         state = self.state  # a check above may have started a stop
         out = self._out
-        if state is _OK or state is _CLAMPED:
-            np.add(u, wall, out=out)
-        else:
+        active = state is _OK or state is _CLAMPED  # then finite: a non-finite value began a stop
+        if not active:
             hold = self._hold  # compliant hold: gravity compensation plus damping
             # Damping acts on the velocity where the torque acts: joint velocity for the direct
             # drives 1-2, motor velocity θ̇ for the SEA joints 3-5. Damping the link velocity
@@ -497,7 +513,8 @@ class Safety:
                 np.multiply(hold, self._release, out=out)
         if not finite and not math.isfinite(float(_sum(out))):
             out[:] = 0.0
-        if not _within_torque_limit(out, self._tau_max, cmd.u):
+        # active: out = u + wall, in the kernel
+        if not _within_torque_limit(u, wall, active, out, self._tau_max, cmd.u):
             flags |= F_TORQUE_SAT
             self._raise(Flag.TORQUE_SAT, "command saturated at the torque limit")
             np.clip(out, -lim.tau_max, lim.tau_max, out=cmd.u)
