@@ -276,8 +276,9 @@ class ImpedanceController:
     ) -> Vec:
         """One control update; returns u (N·m), joint torque for 1-2 and motor torque for 3-5.
 
-        The same arithmetic, in the same order, as the equations above, written into preallocated
-        buffers (``out=``) for the 1 kHz path.
+        The same arithmetic, in the same order, as the equations above: three compiled kernels
+        around pinocchio's M, C, g, the BLAS products and np.tanh, all writing into preallocated
+        buffers for the 1 kHz path.
         """
         cfg = self.cfg
         if s != self._w_s:  # a NaN score is never equal: recomputed (NaN) every tick
