@@ -44,3 +44,9 @@ def njit(signature: str) -> Callable[[Callable[..., Any]], Any]:
             return numba.njit(signature, cache=False, error_model="numpy", fastmath=False)(fn)
 
     return compile_
+
+
+def njit_helper(fn: Callable[..., Any]) -> Any:
+    """A function the kernels call (numba.njit without a signature: it is compiled with, and
+    inlined into, the eager kernel that calls it, so it costs nothing at the call site)."""
+    return numba.njit(cache=True, error_model="numpy", fastmath=False, inline="always")(fn)

@@ -400,9 +400,9 @@ if os.environ.get("EXOAPP_BENCH"):  # pragma: no cover - a measurement, not a te
 def test_shared_ring_keeps_order_across_wraparound_and_counts_drops() -> None:
     """The control process's ring into the recorder: rows come out in order across the wrap,
     a full ring refuses (and counts) a row instead of overwriting one not yet drained."""
-    from exoapp.runtime.recorder_proc import SharedRing
-
     from multiprocessing import resource_tracker
+
+    from exoapp.runtime.recorder_proc import SharedRing
 
     producer = SharedRing(4, 3)
     consumer = SharedRing(4, 3, name=producer.name)

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from exoapp.backends.base import Command, DriveMode, Sensors
 from exoapp.config import AppConfig
-from exoapp.jit import njit
+from exoapp.jit import njit, njit_helper
 from exoapp.robot.dynamics import Dynamics
 from exoapp.robot.limits import PAIR_LIMITS, PairLimit
 
@@ -125,6 +125,27 @@ _A = "f8[:]"  # the caller's vectors (any stride)
 _V = "f8[::1]"  # the safety layer's own
 
 
+@njit_helper
+def _total(x):
+    """Σx from the left, as the built-in sum() of a float list adds."""
+    t = 0.0
+    for v in x:
+        t += v
+    return t
+
+
+@njit_helper
+def _most_over(x, limit):
+    """max(|x_i| − limit_i), with the built-in max()'s comparisons (the first value, then any
+    greater one)."""
+    over = abs(x[0]) - limit[0]
+    for i in range(1, x.size):
+        d = abs(x[i]) - limit[i]
+        if d > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
+            over = d
+    return over
+
+
 @njit(
     f"Tuple((i8, f8))({_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_A}, {_V}, b1, f8, {_V}, {_V},"
     f" {_V}, {_V}, f8, {_V}, i8[:, ::1], f8[:, ::1], f8)"
@@ -159,23 +180,8 @@ def _screen(
     _K_PAIR: a joint pair's margin (pair_ij rows i, j; pair_abcn rows a, b, c (rad), √(a²+b²))
     is inside the soft margin, so Safety.apply's own loop builds that pair's wall.
     """
-    sq = 0.0
-    for x in q:
-        sq += x
-    sqd = 0.0
-    for x in qd:
-        sqd += x
-    ste = 0.0
-    for x in tau_e:
-        ste += x
-    sth = 0.0
-    for x in thetad:
-        sth += x
-    su = 0.0
-    for x in u:
-        su += x
     bits = 0
-    finite = math.isfinite(sq + sqd + ste + sth + su)
+    finite = math.isfinite(_total(q) + _total(qd) + _total(tau_e) + _total(thetad) + _total(u))
     if not finite:
         bits |= _K_NONFINITE
     oldest = age_q[0]
@@ -199,19 +205,9 @@ def _screen(
             bits |= _K_JUMP
     for i in range(5):
         qd_int[i] += qd[i]
-    over = abs(qd[0]) - qd_max[0]
-    for i in range(1, 5):
-        x = abs(qd[i]) - qd_max[i]
-        if x > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
-            over = x
-    if over > 0.0:
+    if _most_over(qd, qd_max) > 0.0:
         bits |= _K_VELOCITY
-    over = abs(tau_e[0]) - tau_e_max[0]
-    for i in range(1, 5):
-        x = abs(tau_e[i]) - tau_e_max[i]
-        if x > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
-            over = x
-    if over > 0.0:
+    if _most_over(tau_e, tau_e_max) > 0.0:
         bits |= _K_TAU_E
     dmin = q[0] - soft_lo[0]
     for i in range(1, 5):
@@ -236,12 +232,7 @@ def _within_torque_limit(u, wall, add, out, tau_max, cmd_u):
     if add:
         for i in range(5):
             out[i] = u[i] + wall[i]
-    over = abs(out[0]) - tau_max[0]
-    for i in range(1, 5):
-        x = abs(out[i]) - tau_max[i]
-        if x > over:  # noqa: PLR1730 (the comparison keeps Python's NaN rule)
-            over = x
-    if over > 0.0:
+    if _most_over(out, tau_max) > 0.0:
         return False
     for i in range(5):
         cmd_u[i] = out[i]
