@@ -16,11 +16,14 @@ from exoapp.eval.predictor import metrics  # noqa: E402
 from exoapp.predict import ForwardIntegration, IntentionPredictor, Predictor  # noqa: E402
 from exoapp.predict.cnn_lstm import CnnLstmArch, CnnLstmNet, CnnLstmPredictor  # noqa: E402
 from exoapp.predict.diffusion import (  # noqa: E402
+    X0_CLIP,
     DiffusionArch,
     DiffusionNet,
     InferenceDenoiser,
+    InferenceEncoder,
     ddim_timesteps,
 )
+from exoapp.predict.kernels import ddim_update  # noqa: E402
 from exoapp.predict.windows import (  # noqa: E402
     TASKS,
     Recording,
@@ -173,12 +176,52 @@ def test_inference_denoiser_matches_the_module(arch: DiffusionArch) -> None:
         torch.testing.assert_close(fast(x, cond), net.denoise(x, cond), rtol=1e-5, atol=1e-5)
 
 
-def test_shipped_predictor_samples_with_the_inference_denoiser() -> None:
+@pytest.mark.parametrize("arch", [DiffusionArch(), DiffusionArch(gru_hidden=24, d_model=16)])
+def test_inference_encoder_matches_the_module(arch: DiffusionArch) -> None:
+    """Sampling's context encoder is the module's GRU and projection: random weights and
+    histories, several batch sizes, and after the GRU's weights change in place."""
+    torch.manual_seed(2)
+    net = DiffusionNet(arch).eval()
+    with torch.no_grad():
+        for prm in net.encoder.parameters():
+            prm.add_(torch.randn_like(prm) * 0.3)
+    fast = InferenceEncoder(net)
+    with torch.inference_mode():
+        for B in (1, 7, 64):
+            feats = torch.randn(B, arch.n_past - 1, 10) * 2.0
+            want = net.encode(feats)
+            assert want.abs().max() > 0.1
+            torch.testing.assert_close(fast(feats), want, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        net.encoder.weight_hh_l0.mul_(-1.5)
+    with torch.inference_mode():
+        torch.testing.assert_close(fast(feats), net.encode(feats), rtol=1e-5, atol=1e-5)
+
+
+def test_ddim_update_is_the_ddim_step() -> None:
+    """The compiled DDIM step against eqs. of DDIM (η = 0) written out in torch, x̂₀'s clip and
+    the last step (ᾱ_prev = 1, where x becomes x̂₀) included."""
+    gen = torch.Generator().manual_seed(3)
+    for a, ap in ((0.02, 0.3), (0.3, 0.8), (0.8, 1.0), (1e-4, 0.05)):
+        x = torch.randn(4000, generator=gen) * 3
+        eps = torch.randn(4000, generator=gen)
+        x0 = ((x - (1 - a) ** 0.5 * eps) / a**0.5).clamp(-X0_CLIP, X0_CLIP)
+        want = x0 if ap >= 1.0 else ap**0.5 * x0 + (1 - ap) ** 0.5 * (x - a**0.5 * x0) / (1 - a) ** 0.5
+        got = x.clone()
+        ddim_update(got.numpy(), eps.numpy(), a, ap, X0_CLIP)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        if a == 1e-4:
+            assert (x0.abs() == X0_CLIP).any()  # the clip was exercised
+
+
+def test_shipped_predictor_samples_with_the_inference_modules() -> None:
     pred = IntentionPredictor.load(WEIGHTS)
     assert isinstance(pred.sampler.denoise, InferenceDenoiser)
+    assert isinstance(pred.sampler.encode, InferenceEncoder)
     mean, std = pred.predict(_past())
     pred.reseed()
     pred.sampler.denoise = pred.net.denoise  # the module's own transformer
+    pred.sampler.encode = pred.net.encode  # and GRU
     m2, s2 = pred.predict(_past())
     np.testing.assert_allclose(mean, m2, atol=1e-6)
     np.testing.assert_allclose(std, s2, atol=1e-6)

@@ -49,6 +49,7 @@ from torch import nn
 from torch.nn import functional
 
 from exoapp.errors import ExoappError
+from exoapp.predict import kernels
 from exoapp.predict.base import DEFAULT_HORIZON, DEFAULT_N_PAST, DEFAULT_RATE_HZ, N_JOINTS, Vec, check_past
 from exoapp.predict.features import from_residual, past_features, residual_target
 
@@ -196,12 +197,14 @@ class InferenceDenoiser:
 
     The same operations as the network's ``nn.TransformerEncoder`` (pre-norm, exact GELU, no
     dropout), on the same parameter tensors (references, so in-place updates are seen), with the
-    attention done by ``scaled_dot_product_attention``. In inference ``nn.MultiheadAttention``
-    takes PyTorch's fused "fast path" instead, whose softmax over a last dimension of 7 (the
-    future steps) is several times slower than over 8 on this CPU. Measured on whole predictions,
-    module against this, with the largest difference of their outputs: ``python -c "from
-    exoapp.predict.diffusion import compare_denoisers; compare_denoisers()"``. They agree to
-    float32 rounding (tests/test_predictor.py); training keeps the module.
+    tokens held as columns: the residual stream is (d_model, step, sample), so that every linear
+    layer is one ``W @ h`` product and the attention between the 7 steps runs for all samples at
+    once in :func:`exoapp.predict.kernels.attention`, the samples being the contiguous, vectorised
+    axis. In inference ``nn.MultiheadAttention`` takes PyTorch's fused fast path instead, whose
+    softmax over a last dimension of 7 is several times slower than over 8 on this CPU. Measured on
+    whole predictions, module against this, with the largest difference of their outputs:
+    ``python -c "from exoapp.predict.diffusion import compare_denoisers; compare_denoisers()"``.
+    They agree to float32 rounding (tests/test_predictor.py); training keeps the module.
     """
 
     def __init__(self, net: DiffusionNet) -> None:
@@ -213,25 +216,67 @@ class InferenceDenoiser:
             a = layer.self_attn
             self.layers.append(
                 (
-                    (layer.norm1.weight, layer.norm1.bias, layer.norm1.eps),
-                    (a.in_proj_weight, a.in_proj_bias, a.out_proj.weight, a.out_proj.bias, a.num_heads),
-                    (layer.norm2.weight, layer.norm2.bias, layer.norm2.eps),
-                    (layer.linear1.weight, layer.linear1.bias, layer.linear2.weight, layer.linear2.bias),
+                    (*_np32(layer.norm1.weight, layer.norm1.bias), layer.norm1.eps),
+                    (a.in_proj_weight.detach(), a.in_proj_bias.detach()[:, None], a.num_heads),
+                    (a.out_proj.weight.detach(), a.out_proj.bias.detach()[:, None]),
+                    (*_np32(layer.norm2.weight, layer.norm2.bias), layer.norm2.eps),
+                    (layer.linear1.weight.detach(), layer.linear1.bias.detach()[:, None]),
+                    (layer.linear2.weight.detach(), layer.linear2.bias.detach()[:, None]),
                 )
             )
+        self.final_norm = (*_np32(net.norm.weight, net.norm.bias), net.norm.eps)
 
     def __call__(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         net = self.net
-        h = net.inp(x) + net.pos[None] + cond[:, None]
-        B, L, D = h.shape
-        for (n1w, n1b, e1), (wi, bi, wo, bo, nh), (n2w, n2b, e2), (w1, b1, w2, b2) in self.layers:
-            y = functional.layer_norm(h, (D,), n1w, n1b, e1)
-            qkv = functional.linear(y, wi, bi).view(B, L, 3, nh, D // nh).permute(2, 0, 3, 1, 4)
-            o = functional.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
-            h = h + functional.linear(o.transpose(1, 2).reshape(B, L, D), wo, bo)
-            y = functional.layer_norm(h, (D,), n2w, n2b, e2)
-            h = h + functional.linear(functional.gelu(functional.linear(y, w1, b1)), w2, b2)
-        return net.out(net.norm(h))
+        B, L, J = x.shape
+        D, N = net.arch.d_model, B * L
+        # Token (step l, sample b) is column l * B + b: h = W_in x + e_pos[l] + cond[b].
+        base = net.pos.detach().t()[:, :, None] + cond.t()[:, None, :]
+        h = torch.addmm(base.view(D, N), net.inp.weight.detach(), x.permute(2, 1, 0).reshape(J, N))
+        h.add_(net.inp.bias.detach()[:, None])
+        y = torch.empty(D, N)
+        o = torch.empty(D, L, B)
+        y_np, o_np = y.numpy(), o.numpy()
+        for norm1, (wi, bi, nh), (wo, bo), norm2, (w1, b1), (w2, b2) in self.layers:
+            kernels.layer_norm(h.numpy(), *norm1, y_np)
+            qkv = torch.addmm(bi, wi, y).view(3 * D, L, B)
+            kernels.attention(qkv.numpy(), nh, o_np)
+            h.addmm_(wo, o.view(D, N)).add_(bo)  # h is this call's own: the residual adds in place
+            kernels.layer_norm(h.numpy(), *norm2, y_np)
+            h.addmm_(w2, functional.gelu(torch.addmm(b1, w1, y))).add_(b2)
+        kernels.layer_norm(h.numpy(), *self.final_norm, y_np)
+        out = torch.addmm(net.out.bias.detach()[:, None], net.out.weight.detach(), y)  # (5, N)
+        return out.view(J, L, B).permute(2, 1, 0)
+
+
+def _np32(*params: torch.Tensor) -> tuple[np.ndarray, ...]:
+    """float32 numpy views of parameters (their storage: in-place updates are seen)."""
+    return tuple(p.detach().numpy() for p in params)
+
+
+class InferenceEncoder:
+    """:meth:`DiffusionNet.encode` for sampling: the GRU in :func:`exoapp.predict.kernels.gru_last`
+    (``nn.GRU`` costs about 0.4 ms on one window), then the same projection. Same weights, read at
+    each call; it agrees with the module to float32 rounding (tests/test_predictor.py)."""
+
+    def __init__(self, net: DiffusionNet) -> None:
+        gru = net.encoder
+        if gru.num_layers != 1 or gru.bidirectional or not gru.batch_first or not gru.bias:
+            raise ExoappError("InferenceEncoder needs a one-layer, one-way, batch-first GRU with biases")
+        self.net = net
+
+    def __call__(self, feats: torch.Tensor) -> torch.Tensor:
+        gru = self.net.encoder
+        h = torch.empty(feats.shape[0], gru.hidden_size)
+        kernels.gru_last(
+            feats.float().contiguous().numpy(),
+            gru.weight_ih_l0.detach().t().contiguous().numpy(),
+            gru.weight_hh_l0.detach().t().contiguous().numpy(),
+            gru.bias_ih_l0.detach().numpy(),
+            gru.bias_hh_l0.detach().numpy(),
+            h.numpy(),
+        )
+        return self.net.ctx(h)
 
 
 class Sampler:
@@ -239,8 +284,9 @@ class Sampler:
 
     def __init__(self, net: DiffusionNet, ddim_steps: int) -> None:
         self.net = net
-        # ε̂(x, cond); compare_denoisers() swaps in the module's own to measure the difference.
+        # ε̂(x, cond) and c(o); compare_denoisers() swaps in the module's own to measure the difference.
         self.denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = InferenceDenoiser(net)
+        self.encode: Callable[[torch.Tensor], torch.Tensor] = InferenceEncoder(net)
         self.steps = ddim_timesteps(min(net.arch.ddim_start, net.arch.T), ddim_steps)
         ab = net.alpha_bar
         with torch.inference_mode():
@@ -251,19 +297,13 @@ class Sampler:
     @torch.inference_mode()
     def sample(self, feats: torch.Tensor, samples: int, gen: torch.Generator) -> torch.Tensor:
         """Normalised residual samples (B, samples, H, 5) for contexts ``feats`` (B, n_past-1, 10)."""
-        net = self.net
-        B, H = feats.shape[0], net.arch.horizon
-        c = net.encode(feats).repeat_interleave(samples, dim=0)  # (B*S, d)
+        B, H = feats.shape[0], self.net.arch.horizon
+        c = self.encode(feats).repeat_interleave(samples, dim=0)  # (B*S, d)
         x = antithetic_noise(B, samples, H, gen).view(B * samples, H, N_JOINTS)
+        x_flat = x.view(-1).numpy()
         for k, tc in enumerate(self.t_cond):
-            eps = self.denoise(x, c + tc)
-            a, ap = self.ab[k], self.ab_prev[k]
-            x0 = ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp_(-X0_CLIP, X0_CLIP)
-            if ap >= 1.0:
-                x = x0
-                break
-            eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
-            x = math.sqrt(ap) * x0 + math.sqrt(1 - ap) * eps
+            eps = self.denoise(x, c + tc).contiguous()
+            kernels.ddim_update(x_flat, eps.view(-1).numpy(), self.ab[k], self.ab_prev[k], X0_CLIP)
         return x.view(B, samples, H, N_JOINTS)
 
 
@@ -482,18 +522,20 @@ def latency_sweep(
 
 def compare_denoisers(path: Path | str | None = None, n: int = 40, rounds: int = 8) -> dict[str, Any]:
     """Latency of one prediction (shipped weights, 32 samples, one thread) with the module's
-    denoiser against :class:`InferenceDenoiser`, in alternating rounds of ``n`` calls so that a
-    drifting host weighs on both alike, and the largest difference of their means and stds (rad)."""
+    denoiser and encoder against :class:`InferenceDenoiser` and :class:`InferenceEncoder`, in
+    alternating rounds of ``n`` calls so that a drifting host weighs on both alike, and the largest
+    difference of their means and stds (rad)."""
     pred = IntentionPredictor.load(path or default_weights_path())
-    fast, module = pred.sampler.denoise, pred.net.denoise
+    s = pred.sampler
+    variants = {"module": (pred.net.denoise, pred.net.encode), "inference": (s.denoise, s.encode)}
     pasts = bench_histories(n, pred.n_past)
-    times: dict[str, list[float]] = {"module": [], "inference": []}
-    out: dict[str, list[np.ndarray]] = {"module": [], "inference": []}
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    out: dict[str, list[np.ndarray]] = {name: [] for name in variants}
     with one_thread():
         try:
             for r in range(rounds):
-                for name, fn in (("module", module), ("inference", fast)):
-                    pred.sampler.denoise = fn
+                for name, (denoise, encode) in variants.items():
+                    s.denoise, s.encode = denoise, encode
                     pred.reseed()
                     for i in range(n):
                         t0 = time.perf_counter_ns()
@@ -502,7 +544,7 @@ def compare_denoisers(path: Path | str | None = None, n: int = 40, rounds: int =
                         if r == 0:
                             out[name].append(np.concatenate([m, sd]))
         finally:
-            pred.sampler.denoise = fast
+            s.denoise, s.encode = variants["inference"]
     diff = max(float(np.abs(a - b).max()) for a, b in zip(out["module"], out["inference"], strict=True))
     res: dict[str, Any] = {"max_abs_diff_rad": diff}
     for name, v in times.items():
