@@ -27,13 +27,15 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from exoapp.runtime.clock import MissTrace, WallClock, machine_steal_s, thread_run_delay_s
+from exoapp.runtime.clock import MissTrace, WallClock, machine_busy_s, machine_steal_s, thread_run_delay_s
 
 NOT_YET = "not implemented yet (issue {n})"
+
+_T = TypeVar("_T")
 
 
 def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
@@ -193,6 +195,20 @@ def bare_loop_under_load(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def measured_alone(fn: Callable[[], _T]) -> tuple[_T, dict[str, float | None]]:
+    """``fn()``'s figures, and what else ran on the machine while it measured. ``others_cpu_s`` is
+    the machine's busy CPU time less this process's own (/proc/stat, 10 ms resolution): near zero
+    when the figures had the machine to themselves, about the wall time when another process kept
+    a core busy meanwhile (on two cores, this host then runs the same code slower)."""
+    busy0, steal0, own0, wall0 = machine_busy_s(), machine_steal_s(), time.process_time(), time.monotonic()
+    out = fn()
+    busy1, steal1, own1, wall1 = machine_busy_s(), machine_steal_s(), time.process_time(), time.monotonic()
+    m: dict[str, float | None] = {"wall_s": wall1 - wall0, "own_cpu_s": own1 - own0}
+    m["others_cpu_s"] = (busy1 - busy0) - (own1 - own0) if busy0 is not None and busy1 is not None else None
+    m["steal_s"] = steal1 - steal0 if steal0 is not None and steal1 is not None else None
+    return out, m
 
 
 def _timeit(fn: Callable[[], object], n: int) -> dict[str, float]:
@@ -511,9 +527,9 @@ def run_bench(
             loop["missed"] - loaded["missed"] if "missed" in loaded else None
         )
         say("component costs")
-        out["components"] = component_costs()
+        out["components"], out["components_machine"] = measured_alone(component_costs)
         say("--fast real-time factor")
-        fast, _ = session_run("hold", fast_s, False, root / "fast")
+        (fast, _), fast_machine = measured_alone(lambda: session_run("hold", fast_s, False, root / "fast"))
         with_models = None
         if mode == "mirror":
             fast_m, _ = session_run(mode, fast_s, False, root / "fast-models", work=work)
@@ -523,6 +539,7 @@ def run_bench(
             "realtime_factor_without_models": fast["realtime_factor"],
             "without_models": "hold",
             "steal_s_without_models": fast.get("machine_steal_s"),  # over its wall time
+            "machine_without_models": fast_machine,  # what else ran meanwhile (start-up included)
             "realtime_factor_with_models": with_models,
             "with_models": work["models"] if mode == "mirror" else None,
         }
@@ -691,12 +708,22 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         else:
             cpu = f"  ({v['cpu_p99_us']:.1f})" if v.get("cpu_p99_us") is not None else ""
             lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}{cpu}")
+    cm = r.get("components_machine") or {}
+    if cm.get("others_cpu_s") is not None:
+        lines.append(
+            f"  (meanwhile the rest of the machine ran {cm['others_cpu_s']:.2f} s of CPU in "
+            f"{cm['wall_s']:.0f} s; the hypervisor took {(cm.get('steal_s') or 0.0) * 1e3:.0f} ms)"
+        )
     lines.append("")
     f = r["fast"]
     st = f.get("steal_s_without_models")
     stolen = "" if st is None else f" (the hypervisor took {st * 1e3:.0f} ms of CPU meanwhile)"
     rtf = f["realtime_factor_without_models"]
     lines.append(f"--fast real-time factor (hold, no models, {f['session_s']:g} s): {rtf:.1f}x{stolen}")
+    fm = f.get("machine_without_models") or {}
+    if fm.get("others_cpu_s") is not None:
+        others, wall = fm["others_cpu_s"], fm["wall_s"]
+        lines.append(f"  (the rest of the machine ran {others:.2f} s of CPU in its {wall:.1f} s)")
     if f.get("realtime_factor_with_models") is not None:
         lines.append(
             f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"

@@ -10,14 +10,18 @@ import json
 import math
 import os
 import re
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
-from exoapp.bench import miss_episodes, table
+from exoapp.bench import measured_alone, miss_episodes, table
 from exoapp.cli import app
-from exoapp.runtime.clock import MissTrace, _steal_ticks, machine_steal_s
+from exoapp.runtime.clock import MissTrace, _busy_ticks, _steal_ticks, machine_busy_s, machine_steal_s
 
 STEAL_REPORTED = machine_steal_s() is not None  # Linux's /proc/stat
 
@@ -103,9 +107,16 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     for k in COMPONENTS:
         assert _number(r["components"][k]["p50_us"]) and _number(r["components"][k]["p99_us"]), k
         assert r["components"][k]["p50_us"] <= r["components"][k]["p99_us"], k
+    cm = r["components_machine"]  # what else ran meanwhile
+    assert cm["wall_s"] > 0 and 0 < cm["own_cpu_s"] <= cm["wall_s"] * (os.cpu_count() or 1) + 0.1
+    if STEAL_REPORTED:  # /proc/stat: the rest of the machine, 10 ms resolution per CPU
+        assert (
+            _number(cm["others_cpu_s"]) and cm["others_cpu_s"] <= cm["wall_s"] * (os.cpu_count() or 1) + 0.1
+        )
     # 3. simulation speed, with and without the models
     assert r["fast"]["session_s"] == 3.0 and _number(r["fast"]["realtime_factor_without_models"])
     assert not STEAL_REPORTED or r["fast"]["steal_s_without_models"] >= 0.0
+    assert r["fast"]["machine_without_models"]["wall_s"] > 0  # what else ran meanwhile
     assert _number(r["fast"]["realtime_factor_with_models"])
     # 4. CAN: the load per bus and the round trip per device
     assert r["can"]["bus_load"] and all(_number(b["worst"]) for b in r["can"]["bus_load"].values())
@@ -142,3 +153,22 @@ def test_steal_is_read_from_the_all_cpus_line_of_proc_stat() -> None:
         b"cpu1 1901342 300159 175876 2156389 12317 0 2504 2032 0 0\n"
     )
     assert _steal_ticks(stat) == 9032  # the 8th figure of "cpu", not of a single CPU's line
+    assert _busy_ticks(stat) == 3802683 + 600317 + 351751 + 0 + 5008  # user nice system irq softirq
+
+
+def test_measured_alone_sees_another_process_busy() -> None:
+    """The components' "what else ran" figure: near zero on a quiet machine (no assertion: the
+    machine is shared), and at least most of the wall time while another process spins."""
+    if machine_busy_s() is None:
+        pytest.skip("no /proc/stat")
+    spin = subprocess.Popen(
+        [sys.executable, "-c", "import time\nt = time.time() + 5\nwhile time.time() < t: pass"]
+    )
+    try:
+        time.sleep(0.3)
+        out, m = measured_alone(lambda: {"slept": time.sleep(1.0)})
+    finally:
+        spin.kill()
+        spin.wait()
+    assert "slept" in out and m["wall_s"] >= 1.0 and m["own_cpu_s"] < 0.2
+    assert m["others_cpu_s"] >= 0.6  # the spinner had a core for the whole second

@@ -70,6 +70,24 @@ def _steal_ticks(stat: bytes) -> int:
     return int(stat.split(b"\n", 1)[0].split()[8])
 
 
+def _busy_ticks(stat: bytes) -> int:
+    # user + nice + system + irq + softirq of "cpu" (guest time is counted in user already)
+    f = stat.split(b"\n", 1)[0].split()
+    return int(f[1]) + int(f[2]) + int(f[3]) + int(f[6]) + int(f[7])
+
+
+def machine_busy_s() -> float | None:
+    """CPU time this machine's CPUs have spent running anything so far (user, nice, system, irq
+    and softirq of /proc/stat's all-CPUs line; not idle, I/O wait or steal), or None where the
+    kernel does not report it. 10 ms resolution (USER_HZ). Less this process's own CPU time over
+    the same span, it is what the rest of the machine ran meanwhile."""
+    try:
+        with open("/proc/stat", "rb") as f:
+            return _busy_ticks(f.read()) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def machine_steal_s() -> float | None:
     """CPU time the hypervisor has taken from this virtual machine so far, all CPUs together
     (the "steal" column of /proc/stat), or None where the kernel does not report it.
