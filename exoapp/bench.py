@@ -201,7 +201,8 @@ def measured_alone(fn: Callable[[], _T]) -> tuple[_T, dict[str, float | None]]:
     """``fn()``'s figures, and what else ran on the machine while it measured. ``others_cpu_s`` is
     the machine's busy CPU time less this process's own (/proc/stat, 10 ms resolution): near zero
     when the figures had the machine to themselves, about the wall time when another process kept
-    a core busy meanwhile (on two cores, this host then runs the same code slower)."""
+    a core busy meanwhile (on two cores, this host then runs the same code slower). Child
+    processes count as the rest of the machine: a session's recorder process does."""
     busy0, steal0, own0, wall0 = machine_busy_s(), machine_steal_s(), time.process_time(), time.monotonic()
     out = fn()
     busy1, steal1, own1, wall1 = machine_busy_s(), machine_steal_s(), time.process_time(), time.monotonic()
@@ -723,7 +724,10 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     fm = f.get("machine_without_models") or {}
     if fm.get("others_cpu_s") is not None:
         others, wall = fm["others_cpu_s"], fm["wall_s"]
-        lines.append(f"  (the rest of the machine ran {others:.2f} s of CPU in its {wall:.1f} s)")
+        lines.append(
+            f"  (the rest of the machine, its recorder process included, ran {others:.2f} s of CPU "
+            f"in {wall:.1f} s)"
+        )
     if f.get("realtime_factor_with_models") is not None:
         lines.append(
             f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"
