@@ -212,6 +212,10 @@ def test_ddim_update_is_the_ddim_step() -> None:
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
         if a == 1e-4:
             assert (x0.abs() == X0_CLIP).any()  # the clip was exercised
+    # A NaN from the network stays NaN: the clip must not turn it into a value inside the range.
+    x = torch.tensor([float("nan"), 0.5])
+    ddim_update(x.numpy(), torch.tensor([0.0, float("nan")]).numpy(), 0.3, 0.8, X0_CLIP)
+    assert torch.isnan(x).all()
 
 
 def test_shipped_predictor_samples_with_the_inference_modules() -> None:
