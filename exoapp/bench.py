@@ -32,6 +32,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from exoapp.runtime.clock import MissTrace, WallClock, machine_busy_s, machine_steal_s, thread_run_delay_s
+from exoapp.versions import package_versions
 
 NOT_YET = "not implemented yet (issue {n})"
 
@@ -468,6 +469,7 @@ def run_bench(
             "cores": os.cpu_count(),
             "python": platform.python_version(),
         },
+        "versions": package_versions(),
         "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
         "commit": _commit(),
         "duration_s": duration_s,

@@ -17,6 +17,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from exoapp.versions import DEPENDENCIES
+
 OK, WARN, FAIL = "ok", "warn", "FAIL"
 
 
@@ -31,10 +33,7 @@ class Check:
 def _versions() -> list[Check]:
     out = [Check("python", OK if sys.version_info >= (3, 11) else FAIL, sys.version.split()[0],
                  "" if sys.version_info >= (3, 11) else "use Python 3.11 or newer")]  # fmt: skip
-    for mod, dist in (("numpy", "numpy"), ("scipy", "scipy"), ("torch", "torch"), ("pybullet", "pybullet"),
-                      ("pinocchio", "pin"), ("piqp", "piqp"), ("can", "python-can"), ("rerun", "rerun-sdk"),
-                      ("typer", "typer"), ("pyarrow", "pyarrow"), ("safetensors", "safetensors"),
-                      ("cantools", "cantools")):  # fmt: skip
+    for mod, dist in DEPENDENCIES:
         try:
             m = importlib.import_module(mod)
             out.append(Check(dist, OK, str(getattr(m, "__version__", "installed"))))

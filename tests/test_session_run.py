@@ -68,6 +68,10 @@ def test_hold_10s_fast_writes_10000_rows_and_every_file(hold_session: Path) -> N
     s = readers.read_summary(hold_session)
     assert s["ticks"] == 10_000 and s["duration_s"] == pytest.approx(10.0)
     assert s["mode"] == "hold" and s["backend"] == "sim" and s["seed"] == 0
+    # The libraries whose arithmetic the figures depend on, as installed (exoapp/versions.py).
+    from importlib.metadata import version
+
+    assert s["versions"]["piqp"] == version("piqp") and s["versions"]["numpy"] == np.__version__
     assert set(s["loop"]) >= {"late_p50_s", "late_p99_s", "late_max_s", "missed", "ctrl_p99_s"}
     # The controller and safety time is measured inside each tick: positive, and part of tick_s.
     sig = readers.signals_numpy(hold_session, ["tick_s", "ctrl_s"])

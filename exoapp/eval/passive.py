@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from exoapp.config import AppConfig
+from exoapp.versions import package_versions
 
 SCENARIO = "severe-raise"
 PAPER = {"iterations_with_refinement": 55, "iterations_without_refinement": 67}
@@ -279,6 +280,7 @@ def run(
             "score": score,
             "fit": fit,
             "config": str(config) if config else None,
+            "versions": package_versions(),  # these figures move with piqp's rounding (exoapp/versions.py)
             "passive": {
                 k: getattr(pc, k)
                 for k in (

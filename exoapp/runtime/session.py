@@ -38,6 +38,7 @@ from exoapp.runtime.clock import SimClock, WallClock
 from exoapp.runtime.loop import ControlLoop, EventQueue
 from exoapp.runtime.recorder_proc import RecorderProcess
 from exoapp.runtime.signals import N_COLUMNS
+from exoapp.versions import package_versions
 
 
 @dataclass
@@ -163,6 +164,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
         "rate_hz": cfg.loop.rate_hz,
         "planned_duration_s": duration_s,
         "scenario": scenario.name,
+        "versions": package_versions(),  # a figure can move with a library's release (exoapp/versions.py)
     }
     create_kwargs = dict(
         root=Path(opts.sessions_dir),
