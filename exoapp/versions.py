@@ -2,7 +2,7 @@
 
 A session's ``meta.json`` and ``summary.json``, the bench's record and ``exoapp eval passive``'s
 result carry them, because a figure can move with a dependency's release while exoapp's code
-stays the same: piqp 0.7.0 solves the refinement QP's plans to within 1e-10 degrees of 0.6.4,
+stays the same: piqp 0.7.0 solves the refinement QP's plans to within 4e-10 degrees of 0.6.4,
 and a 40-repetition individualization (docs/passive.md) amplifies that into different figures.
 """
 

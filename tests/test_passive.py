@@ -111,20 +111,39 @@ def test_bad_options_fail_before_anything_is_written(tmp_path: Path) -> None:
 
 
 def test_shortened_eval_refinement_individualizes_better(tmp_path: Path) -> None:
-    """Figure 20's comparison on a shortened run (N_s = 8, one restart, a 1.5 s lift): the
-    individualized assistance is below the original on all three metrics with refinement, and
-    higher without it. The full run (docs/passive.md) is `exoapp eval passive --json`."""
+    """Figure 20's comparison on a shortened run (N_s = 8, one restart, a 1.5 s lift), seeds 0-2:
+    with refinement the individualized assistance's score and cost are below the original's and
+    below those without refinement on every seed, and so is its tracking RMSE over the seeds. The
+    full run (docs/passive.md) is `exoapp eval passive --json`.
+
+    The RMSE is compared over seeds, not per seed, because on a run this short one seed's
+    figure moves with the QP's rounding: piqp 0.6.4 and 0.7.0 solve the same plans to within
+    4e-10 degrees, yet seed 0's normalized RMSE with refinement is 0.81 with one and 1.02 with
+    the other (seed 2's: 1.07 and 0.91), while the three seeds' mean is 0.90 and 0.91 and the
+    arm without refinement's 0.98 with both (docs/passive.md, "How much one seed says")."""
     from exoapp.eval.passive import run
 
-    r = run(
-        seed=0, restarts=1, n_explore=8, max_iterations=16, lift_s=1.5, chunk_cycles=22, sessions_dir=tmp_path
-    )
-    w, wo = r["with_refinement"], r["without_refinement"]
-    assert w["original"] == wo["original"]  # the same base in both arms (same seed, no refinement)
-    for k in ("rmse_deg", "score", "cost"):
-        assert w["normalized"][k] < 1.0, (k, w["normalized"])
-        assert w["normalized"][k] < wo["normalized"][k], (k, w["normalized"], wo["normalized"])
-    assert w["iterations"] is not None and wo["iterations"] is not None
+    rmse_with, rmse_without = [], []
+    for seed in (0, 1, 2):
+        r = run(
+            seed=seed,
+            restarts=1,
+            n_explore=8,
+            max_iterations=16,
+            lift_s=1.5,
+            chunk_cycles=22,
+            sessions_dir=tmp_path / str(seed),
+        )
+        w, wo = r["with_refinement"], r["without_refinement"]
+        assert w["original"] == wo["original"]  # the same base in both arms (same seed, no refinement)
+        for k in ("score", "cost"):
+            assert w["normalized"][k] < 1.0, (seed, k, w["normalized"])
+            assert w["normalized"][k] < wo["normalized"][k], (seed, k, w["normalized"], wo["normalized"])
+        assert w["iterations"] is not None and wo["iterations"] is not None
+        rmse_with.append(w["normalized"]["rmse_deg"])
+        rmse_without.append(wo["normalized"]["rmse_deg"])
+    assert np.mean(rmse_with) < 1.0, rmse_with
+    assert np.mean(rmse_with) < np.mean(rmse_without), (rmse_with, rmse_without)
 
 
 def _bare_ctx(add_worker: Any, events: list[tuple[str, str]], **kw: Any) -> Any:
