@@ -3,8 +3,9 @@
     python scripts/qp-closed-loop.py plans-a.npy          # under one install
     python scripts/qp-closed-loop.py plans-b.npy plans-a.npy   # under the other: compares
 
-The QP is tests/test_refine.py's (the default config, the test's joint range); the reference
-moves sinusoidally and every third plan has a score gradient, so the s-rows are updated too.
+The QP is the one a mode's Refiner builds (the default config, tests/test_refine.py's joint
+range); the reference moves sinusoidally and every third plan has a score gradient, so the
+s-rows are updated too.
 """
 
 from __future__ import annotations
@@ -16,21 +17,16 @@ import numpy as np
 import piqp
 
 from exoapp.config import AppConfig
-from exoapp.refine.qp import RefinementQP
+from exoapp.refine.planner import Refiner
 
 LO = np.radians([-40.0, 20.0, -25.0, 0.0, -25.0])
 HI = np.radians([10.0, 80.0, 25.0, 60.0, 25.0])
 
 
 def main(out: str, other: str | None) -> None:
-    app = AppConfig()
-    rc = app.refinement
-    qp = RefinementQP(
-        rc, q_min=LO, q_max=HI, v_max=np.array(rc.qd_max_rad_s), a_max=np.array(rc.qdd_max_rad_s2),
-        C_d=np.array(app.controller.C_d), K_d=np.array(app.controller.K_d),
-    )  # fmt: skip
-    rng = np.random.default_rng(0)
     start = np.radians([-10.0, 40.0, 0.0, 30.0, 0.0])
+    qp = Refiner(AppConfig(), start, log_event=lambda *a, **k: None, q_min=LO, q_max=HI).qp  # the mode's QP
+    rng = np.random.default_rng(0)
     q, v = start.copy(), np.zeros(5)
     plans, status = [], Counter()
     for k in range(400):
