@@ -297,6 +297,13 @@ def _run_as_process(case: FaultCase, root: Path, backend: str = "sim") -> tuple[
     cmd = [sys.executable, "-m", "exoapp.cli", "run", "--mode", "hold", "--duration", str(duration),
            "--quiet", "--sessions", str(sessions), "--realtime" if realtime else "--fast",
            *(CAN_FLAGS if can else [])]  # fmt: skip
+    if realtime:
+        # A host stall of 20 ms (steal on a shared machine) trips the overrun rule, and the session
+        # stops on its own before the signal comes: the case would then measure the overrun stop
+        # (its own rows above), not the signal. The burst is the config's largest, 1 s.
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "no-burst.toml").write_text("[loop]\noverrun_burst = 1000\n")
+        cmd += ["--config", str(root / "no-burst.toml")]
     if case.process == "full_disk":
         sessions.mkdir(parents=True)
         res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(sessions)],

@@ -115,6 +115,16 @@ def test_unknown_mode_is_one_clear_line(tmp_path: Path) -> None:
 
 
 def _start_run(root: Path, duration: float) -> subprocess.Popen[bytes]:
+    """A realtime hold session that runs until the test signals it.
+
+    A host stall of 20 ms (steal on a shared CI machine) trips the overrun rule
+    (`loop.overrun_burst`), and the session stops safely on its own before the signal; a
+    clean-clone CI run once failed that way. These tests are about the signal, so the burst is the
+    config's largest (1 s); tests/test_faults.py covers the overrun stop itself.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    cfg = root / "no-burst.toml"
+    cfg.write_text("[loop]\noverrun_burst = 1000\n")
     return subprocess.Popen(
         [
             sys.executable,
@@ -126,6 +136,8 @@ def _start_run(root: Path, duration: float) -> subprocess.Popen[bytes]:
             "--duration",
             str(duration),
             "--realtime",
+            "--config",
+            str(cfg),
             "--sessions",
             str(root),
             "--quiet",
@@ -246,6 +258,44 @@ def test_second_ctrl_c_is_an_emergency_stop(tmp_path: Path) -> None:
     u = np.stack([table[f"u_{i}"].to_numpy() for i in range(1, 6)], 1)
     assert np.abs(u[state == 4]).max() == 0.0
     assert readers.read_summary(session)["status"] == "complete"
+
+
+# A mode whose exit() gets a Ctrl-C: the control task has ended and the files are being written,
+# the window a clean-clone CI run hit (a safety stop, then the test's SIGINT). Run in its own
+# interpreter: in pytest's, a regression would interrupt the whole test run.
+_CTRL_C_AT_EXIT = """
+import os, signal, sys, time
+from pathlib import Path
+from exoapp.runtime.session import RunOptions, run_session
+from exoapp_modes.hold import HoldMode
+
+class CtrlCAtExit(HoldMode):
+    name = "ctrl-c-at-exit"
+    def exit(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)  # the handler runs in this (main) thread at the next bytecode
+        return {"exited": True}
+
+path = run_session(RunOptions(mode=CtrlCAtExit, duration_s=0.5, sessions_dir=Path(sys.argv[1])))
+print(path)
+"""
+
+
+def test_ctrl_c_while_the_files_are_written_still_completes_them(tmp_path: Path) -> None:
+    res = subprocess.run(
+        [sys.executable, "-c", _CTRL_C_AT_EXIT, str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr  # KeyboardInterrupt would end it with a traceback
+    assert "leaked shared_memory" not in res.stderr, res.stderr
+    session = Path(res.stdout.strip().splitlines()[-1])
+    s = readers.read_summary(session)
+    assert s["status"] == "complete" and s["ticks"] == 500
+    assert s["mode_summary"] == {"exited": True}
 
 
 @pytest.mark.parametrize("traced", [False, True])

@@ -199,6 +199,10 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
         status = "aborted"
         extra: dict[str, Any] = {}
         errors: list[BaseException] = []
+        # The Ctrl-C/SIGTERM handlers, once installed, stay until the files are complete: a signal
+        # that came after the control task ended (a safety stop, the planned end) would otherwise
+        # raise KeyboardInterrupt in the middle of writing them (docs/runtime.md, "Stopping").
+        signals = contextlib.ExitStack()
         try:
             ring = recorder.ring
             holder: dict[str, ControlLoop] = {}
@@ -273,10 +277,8 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 loop.stop_event.set()
 
             thread = threading.Thread(target=control, name="exoapp-control", daemon=True)
-            with (
-                _stop_on_signals(operator_stop, safety.estop),
-                _realtime_interpreter(cfg.loop.switch_interval_s, opts.realtime),
-            ):
+            signals.enter_context(_stop_on_signals(operator_stop, safety.estop))
+            with _realtime_interpreter(cfg.loop.switch_interval_s, opts.realtime):
                 wall0 = time.perf_counter()
                 thread.start()
                 recorder_lost = False
@@ -321,9 +323,10 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             extra = {"error": f"{type(e).__name__}: {e}"}
             raise
         finally:
-            if proc_detector is not None:
-                proc_detector.close()
-            recorder.close(extra, status=status)
+            with signals:
+                if proc_detector is not None:
+                    proc_detector.close()
+                recorder.close(extra, status=status)
         if errors:
             raise errors[0]
     return recorder.path
