@@ -44,7 +44,7 @@ from exoapp.backends.base import Sensors
 from exoapp.backends.faults import Fault
 from exoapp.modes.base import Mode, ModeContext, Reference
 
-STOPPED, ESTOPPED = 3, 4
+STOPPING, STOPPED, ESTOPPED = 2, 3, 4
 MAX_EXCURSION_DEG = 3.0  # no joint may pass its range by more than the safety tolerance
 # After a SIGKILL of the control process every process it started must be gone within this time:
 # the recorder's own orphan watchdog ends it 5 s after its parent is gone (recorder_proc.py).
@@ -97,6 +97,10 @@ class FaultCase:
     mode_options: dict[str, Any] = field(default_factory=dict)
     overrides: dict[str, Any] = field(default_factory=dict)
     process: str = ""  # "sigint" | "sigterm" | "sigkill" | "full_disk": run as a child process
+    # A per-tick flag column that records the handling, read instead of the cause's events where
+    # those are capped: a session logs only its first 20 loop.overrun events, and a stalling host
+    # can spend them all before the fault.
+    cause_column: str = ""
     backends: tuple[str, ...] = BACKENDS  # where the case makes sense (module docstring)
     can_faults: list[Any] = field(default_factory=list)  # emulator frame faults (CanFault), CAN only
 
@@ -112,7 +116,7 @@ TRACK = {"amplitude_deg": [10.0, 15.0, 10.0, 15.0, 10.0], "period_s": 3.0, "ramp
 CASES: tuple[FaultCase, ...] = (
     FaultCase("tick overrun", "one tick stalls 3 ms", "handled", 1.0, 0.01, "loop.overrun",
               mode=StallMode, realtime=True, mode_options={"at_s": 1.0, "stall_ms": 3.0},
-              backends=("sim",)),
+              backends=("sim",), cause_column="overrun"),
     FaultCase("overrun burst", "the tick stalls 40 ms", "stop", 1.0, 0.4, "safety.overrun",
               mode=StallMode, realtime=True, mode_options={"at_s": 1.0, "stall_ms": 40.0},
               backends=("sim",)),
@@ -413,6 +417,7 @@ def measure(
     events = readers.read_events(session)
     kinds = [e["kind"] for e in events]
     cols = ["t", "tick", "safety_state"] + [f"q_{i}" for i in range(1, 6)]
+    cols += [case.cause_column] if case.cause_column else []
     sig = readers.signals_numpy(session, cols)
     cfg = read_toml(session / "config.toml")
     lo = np.radians(cfg["robot"]["q_min_deg"])
@@ -427,10 +432,23 @@ def measure(
     except Exception:
         rrd_ok = False
     onset = case.onset_s - (CAN_LAG_S if backend == "can" and case.backend_timed else 0.0)
-    cause_t = next((e["t"] for e in events if e["kind"] == case.cause), None) if case.cause else None
-    if case.process in ("sigint", "sigterm") and cause_t is not None:
-        onset = cause_t  # the signal's arrival, as the session logged it
     t, state = sig["t"], sig["safety_state"]
+    signalled = case.process in ("sigint", "sigterm")
+    # The cause as recorded at or after the fault; one before it (a stall of the host, say) is not
+    # the fault's. A signal's onset is its arrival, as the session logged it.
+    since = -math.inf if signalled else onset - 1e-9
+    cause_t = next((e["t"] for e in events if e["kind"] == case.cause and e["t"] >= since), None)
+    if case.cause_column:  # at the tick's deadline, as its event would say (t is when it ran)
+        nominal = sig["tick"] / float(cfg["loop"]["rate_hz"])
+        flagged = np.flatnonzero((sig[case.cause_column] > 0) & (nominal >= since))
+        cause_t = float(nominal[flagged[0]]) if len(flagged) else None
+    if signalled and cause_t is not None:
+        onset = cause_t
+    # A session that was already stopping before the fault measured nothing about the fault: on a
+    # stalling host the overrun rule can stop a realtime session first.
+    before = state[t < onset - 1e-9]
+    if case.expect in ("stop", "estop", "handled") and len(before) and before.max() >= STOPPING:
+        out["pre_empted"] = s.get("stopped_by") or "a stop before the fault"
     safe = (state >= (ESTOPPED if case.expect == "estop" else STOPPED)) & (t >= onset - 1e-9)
     if case.expect in ("stop", "estop"):
         t_safe = float(t[np.argmax(safe)]) - onset if safe.any() else math.inf
@@ -469,10 +487,10 @@ def measure(
     stopped_early = s.get("stopped_by") != "end of session"
     if case.expect == "handled":
         files_ok = files_ok and not stopped_early
-    within = case.expect in ("killed", "unrecorded stop") or t_safe <= case.bound_s + 1e-9
+    within = case.expect in ("killed", "unrecorded stop") or 0.0 <= t_safe <= case.bound_s + 1e-9
     out["passed"] = bool(
         files_ok and within and out["worst_excursion_deg"] <= MAX_EXCURSION_DEG
-        and (out["cause_logged"] is not False)
+        and (out["cause_logged"] is not False) and not out.get("pre_empted")
     )  # fmt: skip
     out["stopped_by"] = s.get("stopped_by")
     out["session"] = str(session)
@@ -528,7 +546,9 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
         f"went past its range (limit {MAX_EXCURSION_DEG}°). *Files complete*: summary, contiguous ticks, the",
         "recording readable, and over CAN the traffic log read back with python-can; after a SIGKILL, a",
         "readable prefix, the summary written by the recorder as incomplete, and every child process",
-        f"of the killed session gone (within {ORPHANS_GONE_S:.0f} s).",
+        f"of the killed session gone (within {ORPHANS_GONE_S:.0f} s). A session that was already",
+        "stopping when its fault came (a stalling host can trip the overrun rule first) measured",
+        "nothing of the fault: its row says so and does not pass.",
         "",
         "| fault | backend | injected | expected | time to safe state | stated bound | worst excursion "
         "| files complete | passed |",
@@ -542,6 +562,8 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
             continue
         t = r["time_to_safe_s"]
         ts = "-" if math.isnan(t) else ("never" if math.isinf(t) else f"{t * 1e3:.0f} ms")
+        if r.get("pre_empted"):
+            ts = f"not measured: stopped before the fault ({r['pre_empted']})"
         bound = "-" if r["expect"] in ("killed", "unrecorded stop") else f"{r['bound_s'] * 1e3:.0f} ms"
         files = "yes" if not str(r["files"]).startswith("NO") else "no"
         files += "" if r["files"] == "complete" else f" ({r['files']})"
@@ -554,6 +576,8 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
         f"Not run over CAN: {', '.join(sim_only)}. The overrun and hanging-planner cases need",
         '`--realtime`, which the in-process emulator cannot hold at 1 kHz (docs/can.md, "Limits"); the',
         "full disk is a property of the recorder, the same on every backend. Over CAN the SIGINT,",
-        "SIGTERM and SIGKILL cases run in `--fast` (lock-step with the emulator).",
+        "SIGTERM and SIGKILL cases run in `--fast` (lock-step with the emulator). In simulation they",
+        "run in `--realtime` with `loop.overrun_burst = 1000`, so that a stall of the host cannot stop",
+        "the session before the signal comes (the overrun burst row measures that stop).",
     ]
     return "\n".join(lines) + "\n"

@@ -5,14 +5,24 @@ for every case that makes sense there, over emulated CAN (docs/can.md)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from exoapp.data.ueadl import dataset_root
 from exoapp.errors import DataError, ExoappError
-from exoapp.reliability import CASES, MAX_EXCURSION_DEG, ORPHANS_GONE_S, FaultCase, run_case, runs
+from exoapp.reliability import (
+    CASES,
+    MAX_EXCURSION_DEG,
+    ORPHANS_GONE_S,
+    FaultCase,
+    markdown,
+    run_case,
+    runs,
+)
 
 pytestmark = pytest.mark.fault
 
@@ -31,6 +41,25 @@ SUITE = tuple(
 )
 
 
+# A realtime case on a stalling host (a clean-clone CI machine's steal) can be stopped by the overrun
+# rule before its fault, or, for a handled fault, before its end: the session then stopped safely,
+# as it should, but says nothing of the fault. Such a run is repeated, up to REALTIME_TRIES
+# sessions; any other failure, or the same one every time, fails the test.
+REALTIME_TRIES = 3
+
+
+def run_case_on_this_host(case: FaultCase, root: Path, backend: str) -> dict[str, Any]:
+    host: list[str] = []
+    for i in range(REALTIME_TRIES if case.realtime else 1):
+        r = run_case(case, root / f"try{i}", backend)
+        stall = "deadlines in a row" in str(r.get("stopped_by")) and case.name != "overrun burst"
+        if not (r.get("pre_empted") or (case.expect == "handled" and stall)):
+            break
+        host.append(str(r.get("pre_empted") or r.get("stopped_by")))
+    r["host_timing_retries"] = host  # shown by a failing assert
+    return r
+
+
 @pytest.mark.parametrize(
     ("case", "backend"), SUITE, ids=[f"{b}-{c.name.replace(' ', '-')}" for c, b in SUITE]
 )
@@ -40,7 +69,7 @@ def test_fault_ends_safely(case: FaultCase, backend: str, tmp_path: Path) -> Non
             dataset_root()
         except DataError as e:
             pytest.skip(str(e))
-    r = run_case(case, tmp_path, backend)
+    r = run_case_on_this_host(case, tmp_path, backend)
     if r.get("passed") is None:
         pytest.skip(r.get("note", "not runnable here"))
     assert r["backend"] == backend
@@ -77,3 +106,17 @@ def test_a_case_not_meant_for_a_backend_is_not_run(tmp_path: Path) -> None:
     r = run_case(overrun, tmp_path, "can")
     assert r["passed"] is None and "does not run on can" in r["note"]
     assert not any(tmp_path.iterdir()), "nothing was started"
+
+
+def test_a_stop_before_the_fault_is_not_counted_as_its_handling(tmp_path: Path) -> None:
+    """A session that had stopped before its fault came (a host stall tripping the overrun rule,
+    in a realtime case) says nothing of the fault: the case is not measured and does not pass.
+    Here the NaN comes at 0.5 s while the case's fault is stated for 1.5 s."""
+    (nan,) = [c for c in CASES if c.name == "sensor NaN"]
+    early = dataclasses.replace(nan, faults=[dataclasses.replace(nan.faults[0], start_s=0.5)])
+    r = run_case(early, tmp_path, "sim")
+    assert r.get("pre_empted"), r
+    assert r["passed"] is False, r
+    assert "not measured: stopped before the fault" in markdown([r], "test")
+    on_time = run_case(nan, tmp_path / "on-time", "sim")
+    assert on_time["passed"] and "pre_empted" not in on_time, on_time
