@@ -2,8 +2,9 @@
 to fix it; nothing is changed. Checks: Python and the libraries, the shipped weights (loaded the
 way a session loads them), the generated URDF in both pinocchio and PyBullet, the UE-ADL dataset,
 the sessions folder, real-time scheduling, the kernel's preemption model and the hypervisor's
-share of the CPUs (what bounds the control loop's deadlines on a virtual machine), and the CAN
-interfaces python-can offers."""
+share of the CPUs (what bounds the control loop's deadlines on a virtual machine), a bare 1 kHz
+loop measured for 2 s (whether the machine holds the deadlines now), and the CAN interfaces
+python-can offers."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from exoapp.versions import DEPENDENCIES
 
@@ -236,6 +238,39 @@ def _hypervisor() -> Check:
     return Check("hypervisor", WARN, detail, fix)
 
 
+def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, rate_hz: float) -> Check:
+    """What a bare 1 kHz loop measured now says about a ``--realtime`` session on this machine."""
+    missed = int(bare["missed"])
+    run = int(bare["miss_episodes"]["misses_per_episode_max"])
+    p99_us = bare["late_s"]["p99"] * 1e6
+    detail = (
+        f"a bare loop at {rate_hz:.0f} Hz for {duration_s:.0f} s, the control thread's scheduler and "
+        f"priority: "
+        f"{missed} missed deadlines, lateness p99 {p99_us:.0f} us"
+    )
+    if missed == 0:
+        return Check("loop timing", OK, detail)
+    fix = (
+        "rerun when the machine is quiet; run sessions with patients on a dedicated machine (docs/runtime.md)"
+    )
+    if run >= overrun_burst:
+        detail += f"; {run} in a row, which stops a realtime session (loop.overrun_burst = {overrun_burst})"
+    else:
+        detail += f", at most {run} in a row (a realtime session stops at {overrun_burst})"
+    return Check("loop timing", WARN, detail, fix)
+
+
+def _timing(duration_s: float = 2.0) -> Check:
+    """Measured, not inferred: steal and preemption say what can stall the loop, this says whether
+    it stalls now. Nothing else of exoapp runs meanwhile, so it is the best a session could do."""
+    from exoapp.bench import bare_loop
+    from exoapp.config import AppConfig
+
+    loop = AppConfig().loop
+    bare = bare_loop(duration_s, loop.rate_hz, loop.spin_s, loop.switch_interval_s, loop.rt_priority)
+    return timing_verdict(bare, loop.overrun_burst, duration_s, loop.rate_hz)
+
+
 def _can() -> Check:
     try:
         import can
@@ -269,5 +304,5 @@ def _can() -> Check:
 
 
 def run(root: Path, sessions: Path) -> list[Check]:
-    machine = [_sessions(sessions), _realtime(), _preemption(), _hypervisor(), _can()]
+    machine = [_sessions(sessions), _realtime(), _preemption(), _hypervisor(), _timing(), _can()]
     return [*_versions(), *_weights(root), _urdf(), _dataset(), *machine]

@@ -8,7 +8,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from exoapp.cli import app
-from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, preempt_model, run, steal_share
+from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, preempt_model, run, steal_share, timing_verdict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,8 +53,25 @@ def test_the_hypervisors_share_is_steal_over_all_cpu_time() -> None:
     assert steal_share(1.0, 0.0, 2) is None
 
 
-def test_doctor_reports_the_kernel_and_the_hypervisor(tmp_path: Path) -> None:
+def test_doctor_reports_the_kernel_the_hypervisor_and_the_loop_timing(tmp_path: Path) -> None:
     checks = {c.name: c for c in run(ROOT, tmp_path / "s")}
-    for name in ("kernel preemption", "hypervisor"):
+    assert "missed deadlines" in checks["loop timing"].detail  # measured for 2 s, whatever it finds
+    for name in ("kernel preemption", "hypervisor", "loop timing"):
         assert checks[name].status in (OK, WARN) and checks[name].detail
         assert checks[name].status == OK or checks[name].fix  # a warning says what to do
+
+
+def test_the_loop_timing_check_says_whether_a_realtime_session_would_stop() -> None:
+    def bare(missed: int, in_a_row: int) -> dict[str, object]:
+        return {
+            "missed": missed,
+            "miss_episodes": {"misses_per_episode_max": in_a_row},
+            "late_s": {"p99": 2e-5},
+        }
+
+    quiet = timing_verdict(bare(0, 0), 20, 2.0, 1000.0)
+    assert quiet.status == OK and "0 missed deadlines" in quiet.detail and not quiet.fix
+    some = timing_verdict(bare(5, 3), 20, 2.0, 1000.0)
+    assert some.status == WARN and "at most 3 in a row" in some.detail and some.fix
+    stalls = timing_verdict(bare(300, 25), 20, 2.0, 1000.0)
+    assert stalls.status == WARN and "25 in a row, which stops a realtime session" in stalls.detail
