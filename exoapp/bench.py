@@ -450,6 +450,11 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
     }
 
 
+# loop.overrun_burst of the bench's realtime session: the config's largest (1 s of misses in a
+# row), so that the session runs its whole duration; its misses are counted all the same.
+BENCH_OVERRUN_BURST = 1000
+
+
 def run_bench(
     duration_s: float = 60.0,
     memory_s: float = 600.0,
@@ -486,10 +491,15 @@ def run_bench(
             duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait
         )
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
-        summary, _ = session_run(mode, duration_s, True, root / "rt", work=work)
+        # The whole duration is measured: a stall of the host that trips the overrun rule would
+        # otherwise stop the session safely and leave its lateness and misses over part of it.
+        loop_overrides = {**work["overrides"].get("loop", {}), "overrun_burst": BENCH_OVERRUN_BURST}
+        rt_work = {**work, "overrides": {**work["overrides"], "loop": loop_overrides}}
+        summary, _ = session_run(mode, duration_s, True, root / "rt", work=rt_work)
         session_dir = next((root / "rt").iterdir())
         loop = summary["loop"]
         late = {"p50": loop["late_p50_s"], "p99": loop["late_p99_s"], "max": loop["late_max_s"]}
+        from exoapp.config import read_toml
         from exoapp.sessions.readers import signals_numpy
 
         got = signals_numpy(session_dir, ["late_s", "ctrl_s"])
@@ -513,6 +523,7 @@ def run_bench(
                 "models": work["models"],
                 "worker_errors": summary.get("worker_errors"),
                 "stopped_by": summary.get("stopped_by"),
+                "overrun_burst": read_toml(session_dir / "config.toml")["loop"]["overrun_burst"],
             },
             "bare": bare,
             "late_p99_ratio": (late["p99"] / bare["late_s"]["p99"]) if bare["late_s"]["p99"] > 0 else None,
@@ -672,6 +683,11 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f" {ep.get('episodes', 0):7d} {'n/a' if apart is None else f'{apart:.2f}':>8}"
         )
     lines.append("  (stalls: misses grouped into episodes; apart: median time between their starts)")
+    if lo.get("stopped_by") not in (None, "end of session"):
+        lines.append(
+            f"  the realtime session stopped safely on its own ({lo['stopped_by']}) after "
+            f"{lo['ticks']} ticks: the figures above cover those, and the last of them stopping"
+        )
     if loaded.get("note"):
         lines.append(f"  bare loop beside the models: {loaded['note']}")
     beyond = r["loop"].get("missed_beyond_bare_under_load")

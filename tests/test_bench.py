@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.bench import measured_alone, miss_episodes, table
+from exoapp.bench import BENCH_OVERRUN_BURST, measured_alone, miss_episodes, table
 from exoapp.cli import app
 from exoapp.runtime.clock import MissTrace, _busy_ticks, _steal_ticks, machine_busy_s, machine_steal_s
 
@@ -97,6 +97,7 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert r["targets"]["missed_beyond_bare_0"]["value"] == missed - idle
     ex = r["loop"]["exoapp"]
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
+    assert ex["overrun_burst"] == BENCH_OVERRUN_BURST  # as the session's config.toml has it
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
     # controller + safety + dynamics as the loop ran them: inside the tick, and the in-loop target
     cu = ex["ctrl_us"]
@@ -133,6 +134,10 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     # the readable table of the same result (what `exoapp bench` prints without --json)
     text = table(r, None)
     assert "--fast real-time factor (hold, no models, 3 s)" in text
+    assert ("stopped safely on its own" in text) == (ex["stopped_by"] != "end of session")
+    early = {**ex, "stopped_by": "the planner stopped", "ticks": 900}
+    stopped = {**r, "loop": {**r["loop"], "exoapp": early}}
+    assert "stopped safely on its own (the planner stopped) after 900 ticks" in table(stopped, None)
 
 
 def test_bare_loop_traces_its_misses_when_asked() -> None:
