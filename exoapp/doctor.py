@@ -245,8 +245,7 @@ def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, 
     p99_us = bare["late_s"]["p99"] * 1e6
     detail = (
         f"a bare loop at {rate_hz:.0f} Hz for {duration_s:.0f} s, the control thread's scheduler and "
-        f"priority: "
-        f"{missed} missed deadlines, lateness p99 {p99_us:.0f} us"
+        f"priority: {missed} missed deadlines, lateness p99 {p99_us:.0f} us"
     )
     if missed == 0:
         return Check("loop timing", OK, detail)
