@@ -450,11 +450,6 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
     }
 
 
-# loop.overrun_burst of the bench's realtime session: the config's largest (1 s of misses in a
-# row), so that the session runs its whole duration; its misses are counted all the same.
-BENCH_OVERRUN_BURST = 1000
-
-
 def run_bench(
     duration_s: float = 60.0,
     memory_s: float = 600.0,
@@ -484,16 +479,15 @@ def run_bench(
     with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
         root = Path(d)
         say(f"bare loop, {duration_s:.0f} s")
-        from exoapp.config import AppConfig
+        from exoapp.config import NO_OVERRUN_STOP, AppConfig
 
         lc = AppConfig().loop
         bare = bare_loop(
             duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait
         )
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
-        # The whole duration is measured: a stall of the host that trips the overrun rule would
-        # otherwise stop the session safely and leave its lateness and misses over part of it.
-        loop_overrides = {**work["overrides"].get("loop", {}), "overrun_burst": BENCH_OVERRUN_BURST}
+        # The whole duration is measured (config.NO_OVERRUN_STOP); its misses are counted all the same.
+        loop_overrides = {**work["overrides"].get("loop", {}), **NO_OVERRUN_STOP["loop"]}
         rt_work = {**work, "overrides": {**work["overrides"], "loop": loop_overrides}}
         summary, _ = session_run(mode, duration_s, True, root / "rt", work=rt_work)
         session_dir = next((root / "rt").iterdir())

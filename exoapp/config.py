@@ -72,6 +72,18 @@ class LoopConfig:
     )
 
 
+# Config overrides for runs that measure something other than the overrun stop (the bench's
+# realtime session, the signal tests and fault cases): loop.overrun_burst at the largest value the
+# config accepts, so that a stall of the host cannot stop the session safely before what is measured.
+NO_OVERRUN_STOP: dict[str, dict[str, Any]] = {
+    "loop": {
+        "overrun_burst": int(
+            next(f for f in dataclasses.fields(LoopConfig) if f.name == "overrun_burst").metadata["hi"]
+        )
+    }
+}
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     upper_arm_m: float = param(0.30, "m", "upper-arm segment length (shoulder to elbow)", lo=0.22, hi=0.42)

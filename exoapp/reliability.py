@@ -286,6 +286,15 @@ def wait_gone(pids: list[int], timeout_s: float) -> tuple[float, list[int]]:
     return time.monotonic() - t0, left
 
 
+def no_overrun_stop_config(folder: Path) -> Path:
+    """A config file of :data:`exoapp.config.NO_OVERRUN_STOP`, for an ``exoapp run`` child."""
+    from exoapp.config import NO_OVERRUN_STOP, dump_toml
+
+    folder.mkdir(parents=True, exist_ok=True)
+    dump_toml(NO_OVERRUN_STOP, folder / "no-overrun-stop.toml")
+    return folder / "no-overrun-stop.toml"
+
+
 def _run_as_process(case: FaultCase, root: Path, backend: str = "sim") -> tuple[Path, str, dict[str, Any]]:
     """Run ``exoapp run`` as a child; deliver the signal (or fill the disk).
 
@@ -301,13 +310,8 @@ def _run_as_process(case: FaultCase, root: Path, backend: str = "sim") -> tuple[
     cmd = [sys.executable, "-m", "exoapp.cli", "run", "--mode", "hold", "--duration", str(duration),
            "--quiet", "--sessions", str(sessions), "--realtime" if realtime else "--fast",
            *(CAN_FLAGS if can else [])]  # fmt: skip
-    if realtime:
-        # A host stall of 20 ms (steal on a shared machine) trips the overrun rule, and the session
-        # stops on its own before the signal comes: the case would then measure the overrun stop
-        # (its own rows above), not the signal. The burst is the config's largest, 1 s.
-        root.mkdir(parents=True, exist_ok=True)
-        (root / "no-burst.toml").write_text("[loop]\noverrun_burst = 1000\n")
-        cmd += ["--config", str(root / "no-burst.toml")]
+    if realtime:  # the signal, not a host stall's overrun stop (its own rows above)
+        cmd += ["--config", str(no_overrun_stop_config(root))]
     if case.process == "full_disk":
         sessions.mkdir(parents=True)
         res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(sessions)],

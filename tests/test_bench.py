@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.bench import BENCH_OVERRUN_BURST, measured_alone, miss_episodes, table
+from exoapp.bench import measured_alone, miss_episodes, table
 from exoapp.cli import app
+from exoapp.config import NO_OVERRUN_STOP
 from exoapp.runtime.clock import MissTrace, _busy_ticks, _steal_ticks, machine_busy_s, machine_steal_s
 
 STEAL_REPORTED = machine_steal_s() is not None  # Linux's /proc/stat
@@ -97,7 +98,7 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert r["targets"]["missed_beyond_bare_0"]["value"] == missed - idle
     ex = r["loop"]["exoapp"]
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
-    assert ex["overrun_burst"] == BENCH_OVERRUN_BURST  # as the session's config.toml has it
+    assert ex["overrun_burst"] == NO_OVERRUN_STOP["loop"]["overrun_burst"] == 1000  # its config.toml
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
     # controller + safety + dynamics as the loop ran them: inside the tick, and the in-loop target
     cu = ex["ctrl_us"]

@@ -15,6 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from exoapp.cli import app
+from exoapp.reliability import no_overrun_stop_config
 from exoapp.runtime.clock import MissTrace, machine_steal_s
 from exoapp.sessions import readers
 
@@ -122,9 +123,7 @@ def _start_run(root: Path, duration: float) -> subprocess.Popen[bytes]:
     clean-clone CI run once failed that way. These tests are about the signal, so the burst is the
     config's largest (1 s); tests/test_faults.py covers the overrun stop itself.
     """
-    root.mkdir(parents=True, exist_ok=True)
-    cfg = root / "no-burst.toml"
-    cfg.write_text("[loop]\noverrun_burst = 1000\n")
+    cfg = no_overrun_stop_config(root)
     return subprocess.Popen(
         [
             sys.executable,
