@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from exoapp.config import NO_OVERRUN_STOP
 from exoapp.errors import ExoappError
 from exoapp.runtime.session import RunOptions, run_session
 from exoapp.runtime.worker_proc import Mailbox, ProcessWorker
@@ -20,8 +21,10 @@ from exoapp.sessions import readers
 # control thread late 20 ticks in a row (loop.overrun_burst), and a planner process that sent no
 # plan for 0.25 s (PlanFeed). On this project's VMs a vCPU can stop for that long (a clean-clone
 # run on a host a third as fast as usual tripped each once); the session then stops the robot
-# safely, as it should. Such a stop is rerun, up to REALTIME_TRIES sessions; any other stop, or
-# the same stop every time, fails the test.
+# safely, as it should. These tests are about the worker processes, so the overrun rule is set
+# out of reach (config.NO_OVERRUN_STOP; a stalling host once tripped it in all three tries of
+# two tests, and tests/test_faults.py covers it). A planner stop is rerun, up to REALTIME_TRIES
+# sessions; any other stop, or the same stop every time, fails the test.
 HOST_TIMING_STOPS = ("deadlines in a row", "no plan for")
 REALTIME_TRIES = 3
 
@@ -29,6 +32,8 @@ REALTIME_TRIES = 3
 def run_realtime(opts: RunOptions) -> tuple[Path, dict[str, Any]]:
     """Run a realtime session; rerun it while it stopped on a host-timing rule (above)."""
     why: list[str] = []
+    loop = {**opts.overrides.get("loop", {}), **NO_OVERRUN_STOP["loop"]}
+    opts = dataclasses.replace(opts, overrides={**opts.overrides, "loop": loop})
     for i in range(REALTIME_TRIES):
         o = dataclasses.replace(opts, sessions_dir=Path(opts.sessions_dir) / f"try{i}")
         path = run_session(o)
