@@ -105,6 +105,13 @@ class FaultCase:
     can_faults: list[Any] = field(default_factory=list)  # emulator frame faults (CanFault), CAN only
 
     @property
+    def measures_overrun(self) -> bool:
+        """Whether the case is about the overrun rule itself. Every other realtime case runs with
+        :data:`exoapp.config.NO_OVERRUN_STOP`: a stall of the host would otherwise stop the session
+        on that rule before (or instead of) what the case measures."""
+        return self.cause in ("loop.overrun", "safety.overrun")
+
+    @property
     def backend_timed(self) -> bool:
         """Whether the fault is timed by the backend's clock rather than the loop's (CAN_LAG_S)."""
         return bool(self.faults or self.can_faults) or self.name == "stream dropout"
@@ -207,6 +214,14 @@ def _stream_dropout(case: FaultCase, root: Path) -> Path:
     return p
 
 
+def _overrides(case: FaultCase, realtime: bool) -> dict[str, Any]:
+    from exoapp.config import NO_OVERRUN_STOP
+
+    if not realtime or case.measures_overrun:
+        return dict(case.overrides)
+    return {**case.overrides, "loop": {**case.overrides.get("loop", {}), **NO_OVERRUN_STOP["loop"]}}
+
+
 def _run_in_process(case: FaultCase, root: Path, backend: str = "sim") -> Path:
     from exoapp.runtime.session import RunOptions, run_session
 
@@ -224,7 +239,7 @@ def _run_in_process(case: FaultCase, root: Path, backend: str = "sim") -> Path:
             realtime=case.realtime and not can,
             sessions_dir=root / "s",
             mode_options=dict(case.mode_options),
-            overrides=dict(case.overrides),
+            overrides=_overrides(case, realtime=case.realtime and not can),
             faults=list(case.faults),
             emulate=can,
             confirm_enable=can,  # the emulator has no patient (docs/can-emulated.toml)
@@ -310,7 +325,7 @@ def _run_as_process(case: FaultCase, root: Path, backend: str = "sim") -> tuple[
     cmd = [sys.executable, "-m", "exoapp.cli", "run", "--mode", "hold", "--duration", str(duration),
            "--quiet", "--sessions", str(sessions), "--realtime" if realtime else "--fast",
            *(CAN_FLAGS if can else [])]  # fmt: skip
-    if realtime:  # the signal, not a host stall's overrun stop (its own rows above)
+    if realtime and not case.measures_overrun:  # FaultCase.measures_overrun
         cmd += ["--config", str(no_overrun_stop_config(root))]
     if case.process == "full_disk":
         sessions.mkdir(parents=True)
@@ -580,8 +595,8 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
         f"Not run over CAN: {', '.join(sim_only)}. The overrun and hanging-planner cases need",
         '`--realtime`, which the in-process emulator cannot hold at 1 kHz (docs/can.md, "Limits"); the',
         "full disk is a property of the recorder, the same on every backend. Over CAN the SIGINT,",
-        "SIGTERM and SIGKILL cases run in `--fast` (lock-step with the emulator). In simulation they",
-        "run in `--realtime` with `loop.overrun_burst = 1000`, so that a stall of the host cannot stop",
-        "the session before the signal comes (the overrun burst row measures that stop).",
+        "SIGTERM and SIGKILL cases run in `--fast` (lock-step with the emulator). The `--realtime`",
+        "cases other than the two overrun rows run with `loop.overrun_burst = 1000`, so that a stall of",
+        "the host cannot stop the session on that rule before what the case measures.",
     ]
     return "\n".join(lines) + "\n"

@@ -45,7 +45,7 @@ SUITE = tuple(
 # rule before its fault, or, for a handled fault, before its end: the session then stopped safely,
 # as it should, but says nothing of the fault. Such a run is repeated, up to REALTIME_TRIES
 # sessions; any other failure, or the same one every time, fails the test.
-REALTIME_TRIES = 3
+REALTIME_TRIES = 5  # three were not enough for the tick overrun on 2026-12-20's host
 
 
 def run_case_on_this_host(case: FaultCase, root: Path, backend: str) -> dict[str, Any]:
