@@ -136,9 +136,9 @@ def run(
     if (s.get("events_by_kind") or {}).get("detector.untrained_mode"):
         from exoapp.sessions.readers import read_events
 
-        for e in read_events(path):
-            if e["kind"] == "detector.untrained_mode":
-                typer.echo(f"  warning: {e['message']}")
+        for ev in read_events(path):
+            if ev["kind"] == "detector.untrained_mode":
+                typer.echo(f"  warning: {ev['message']}")
     typer.echo(f"  view it: exoapp view {path}")
     typer.echo(f"  report:  exoapp report {path}")
 

@@ -141,10 +141,10 @@ def score_lever_cmd(
             f"lever, {v['windows']} {k} windows: median s {v['score_median']:.3f}, "
             f"|ds/dtau_e| median {v['grad_norm_median']:.3f} /N·m"
         )
-        for e in (x for x in v if x.startswith("eps_")):
-            c = v[e]
+        for step in (x for x in v if x.startswith("eps_")):
+            c = v[step]
             typer.echo(
-                f"  step {e[4:]} N·m along -grad: predicted {c['predicted_change_median']:+.3f}, "
+                f"  step {step[4:]} N·m along -grad: predicted {c['predicted_change_median']:+.3f}, "
                 f"actual {c['actual_change_median']:+.3f} (lowered in {100 * c['lowered_fraction']:.0f} %)"
             )
     for j, v in res["response"].items():

@@ -205,14 +205,14 @@ def run(
                 }
             )
         strongest = max(range(len(s_weights)), key=lambda i: s_weights[i])
-        p = Path(paths[strongest])
+        strong = Path(paths[strongest])
         if progress:
             progress(f"the gradient as a lever, on the w_s = {s_weights[strongest]:g} session")
         scorer = load_scorer("diffusion", None, ddim_steps=0, fixed_noise=True, threads=2)
         k = ticks_per_sample(cfg.loop.rate_hz, scorer.sample_rate_hz)
-        lev = lever(session_samples(p, k), scorer, every=round(scorer.sample_rate_hz))
+        lev = lever(session_samples(strong, k), scorer, every=round(scorer.sample_rate_hz))
         cols = [f"{n}_{i}" for n in ("q_d", "q_r", "tau_e", "q") for i in range(1, 6)]
-        d = signals_numpy(p, cols)
+        d = signals_numpy(strong, cols)
 
         def m(n: str) -> NDArray[np.float64]:
             return np.stack([np.asarray(d[f"{n}_{i}"], dtype=np.float64) for i in range(1, 6)], 1)
@@ -232,7 +232,7 @@ def run(
             "n_lifts": n_lifts,
             "sweep": sweep,
             "lever": {k_: v for k_, v in lev.items() if k_ != "windows"},
-            "lever_session": str(p),
+            "lever_session": str(strong),
             "response": resp,
             "model_tau_e_per_rad": model,
         }

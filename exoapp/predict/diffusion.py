@@ -267,13 +267,14 @@ class InferenceEncoder:
 
     def __call__(self, feats: torch.Tensor) -> torch.Tensor:
         gru = self.net.encoder
-        h = torch.empty(feats.shape[0], gru.hidden_size)
+        w = dict(gru.named_parameters())  # weight_ih_l0, weight_hh_l0, bias_ih_l0, bias_hh_l0
+        h = torch.empty(feats.shape[0], w["weight_hh_l0"].shape[1])
         kernels.gru_last(
             feats.float().contiguous().numpy(),
-            gru.weight_ih_l0.detach().t().contiguous().numpy(),
-            gru.weight_hh_l0.detach().t().contiguous().numpy(),
-            gru.bias_ih_l0.detach().numpy(),
-            gru.bias_hh_l0.detach().numpy(),
+            w["weight_ih_l0"].detach().t().contiguous().numpy(),
+            w["weight_hh_l0"].detach().t().contiguous().numpy(),
+            w["bias_ih_l0"].detach().numpy(),
+            w["bias_hh_l0"].detach().numpy(),
             h.numpy(),
         )
         return self.net.ctx(h)
@@ -510,7 +511,7 @@ def latency_sweep(
         torch.manual_seed(0)
         net = DiffusionNet(DiffusionArch(d_model=d, n_layers=layers, ffn=2 * d))
         for k in steps:
-            r = {"d_model": d, "n_layers": layers, "ddim_steps": k, "samples": samples}
+            r: dict[str, Any] = {"d_model": d, "n_layers": layers, "ddim_steps": k, "samples": samples}
             r.update(latency(IntentionPredictor(net, samples=samples, ddim_steps=k), n))
             rows.append(r)
             print(

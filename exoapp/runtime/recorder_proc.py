@@ -79,7 +79,7 @@ class SharedRing:
         self.dropped = 0
         # The producer's side reads and stores the counters through a memoryview (a Python int
         # per access, a third of numpy's item access) and keeps its own head: it is its only writer.
-        self._ctr_mv = memoryview(self.ctr)
+        self._ctr_mv = memoryview(self.ctr)  # type: ignore[arg-type]  # (ndarray is a buffer; its stubs omit it)
         self._head = int(self.ctr[0])
 
     @property

@@ -179,7 +179,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
         rerun_signal_rate_hz=cfg.recorder.rerun_rate_hz,
         q_limits_rad=(limits.q_min, limits.q_max),
     )
-    live_detector = None
+    live_detector: Any = None  # LiveDetector, or ProcessLiveDetector under --realtime
     proc_detector: Any = None
     if cfg.detector.enabled:  # detector (issue 7): load the weights before anything is written
         from exoapp.detect.live import from_config as _live_detector

@@ -61,7 +61,7 @@ class LogHistogram:
         self.max = -math.inf
         self._under_max = -math.inf  # the largest value in the underflow bin
 
-    def add(self, values: F64) -> None:
+    def add(self, values: F64 | float) -> None:
         x = np.asarray(values, dtype=np.float64)
         x = x[np.isfinite(x)]
         if len(x) == 0:

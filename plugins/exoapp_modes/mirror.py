@@ -88,13 +88,13 @@ def load_predictor(choice: str, cfg: Any, log_event: Any) -> Predictor:
         if choice == "cnn_lstm" or "cnn_lstm" in weights.name:
             from exoapp.predict.cnn_lstm import CnnLstmPredictor
 
-            return CnnLstmPredictor.load(weights)  # type: ignore[no-any-return]
+            return CnnLstmPredictor.load(weights)
         from exoapp.predict.diffusion import IntentionPredictor
 
         kw: dict[str, Any] = {}
         if pcfg is not None:
             kw = {"samples": pcfg.samples, "ddim_steps": pcfg.ddim_steps, "seed": pcfg.seed}
-        return IntentionPredictor.load(weights, **kw)  # type: ignore[no-any-return]
+        return IntentionPredictor.load(weights, **kw)
     except ImportError as e:
         raise ModeError(
             f"mirror: predictor {choice!r} is not available ({e})", hint="use predictor=forward"
@@ -306,11 +306,11 @@ class MirrorMode(Mode):
         lo = _vec5("q_min_deg", options["q_min_deg"]) if "q_min_deg" in options else lo_t
         hi = _vec5("q_max_deg", options["q_max_deg"]) if "q_max_deg" in options else hi_t
         check_range(lo, hi, lo_t, hi_t, "mirror: q_min_deg/q_max_deg")  # Table 3, before any file
-        for k, lo, hi in (("epsilon", 0.0, 0.5), ("stale_s", 0.0, 5.0), ("jump_deg", 0.0, 90.0)):
+        for k, bottom, top in (("epsilon", 0.0, 0.5), ("stale_s", 0.0, 5.0), ("jump_deg", 0.0, 90.0)):
             if k in options:
                 x = options[k]
-                if isinstance(x, bool) or not isinstance(x, (int, float)) or not lo < x <= hi:
-                    raise ModeError(f"mirror: option {k}: expected a number in ({lo}, {hi}], got {x!r}")
+                if isinstance(x, bool) or not isinstance(x, (int, float)) or not bottom < x <= top:
+                    raise ModeError(f"mirror: option {k}: expected a number in ({bottom}, {top}], got {x!r}")
         if options.get("planner", "auto") not in ("auto", "process", "thread"):
             raise ModeError(f"mirror: option planner: auto, process or thread, got {options['planner']!r}")
         if "inject" in options:
@@ -393,7 +393,7 @@ class MirrorMode(Mode):
             self._take_predictor()  # checked by prepare(); the worker process loads its own
 
             inbox, outbox = _mailboxes(self.n_knots)
-            self.proc = ProcessWorker(
+            self.proc: ProcessWorker | None = ProcessWorker(
                 "mirror-plan",
                 "exoapp_modes.mirror:worker_factory",
                 {"cfg": to_dict(cfg), "options": popts, "q0": q0.tolist()},

@@ -213,7 +213,8 @@ class SimBackend:
         self._spring = np.zeros(3)
         # _step stores PyBullet's floats through memoryviews of the state arrays (an item store
         # costs a tenth of assigning a list to a slice); the arrays are never rebound.
-        self._state_views = (memoryview(self.q), memoryview(self.qd), memoryview(self.tau_f_true))
+        # (numpy's stubs do not declare the buffer protocol that ndarray implements)
+        self._state_views = (memoryview(self.q), memoryview(self.qd), memoryview(self.tau_f_true))  # type: ignore[arg-type]
         # The noise is drawn _NOISE_BLOCK ticks at a time and scaled once: the generator fills an
         # array with the same values, in the same order, as one call a tick, but a call costs
         # 1.5 µs in isolation and 4-10 µs inside the session's tick (it releases the GIL and its
