@@ -154,6 +154,21 @@ def bare_loop(
     }
 
 
+def bare_best(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """What the machine gave an idle loop at best around exoapp's loop: the lower lateness p99 and
+    the fewer missed deadlines of the bare loops run before and after it, each with the loop it
+    came from. The targets compare exoapp's loop with these, so that a minute in which the host
+    took the CPU away from one bare loop cannot meet them for exoapp (docs/bench.md)."""
+    p99 = min((before, "before"), (after, "after"), key=lambda x: x[0]["late_s"]["p99"])
+    missed = min((before, "before"), (after, "after"), key=lambda x: x[0]["missed"])
+    return {
+        "late_p99_s": p99[0]["late_s"]["p99"],
+        "late_p99_from": p99[1],
+        "missed": missed[0]["missed"],
+        "missed_from": missed[1],
+    }
+
+
 def bare_loop_under_load(
     duration_s: float, root: Path, work: dict[str, Any], loop_args: tuple[Any, ...], startup_s: float = 120.0
 ) -> dict[str, Any]:
@@ -482,9 +497,8 @@ def run_bench(
         from exoapp.config import NO_OVERRUN_STOP, AppConfig
 
         lc = AppConfig().loop
-        bare = bare_loop(
-            duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait
-        )
+        loop_args = (lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait)
+        bare = bare_loop(duration_s, *loop_args)
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
         # The whole duration is measured (config.NO_OVERRUN_STOP); its misses are counted all the same.
         loop_overrides = {**work["overrides"].get("loop", {}), **NO_OVERRUN_STOP["loop"]}
@@ -499,6 +513,9 @@ def run_bench(
         got = signals_numpy(session_dir, ["late_s", "ctrl_s"])
         late_all = got["late_s"]
         late["p99_9"] = float(np.percentile(late_all, 99.9))
+        say(f"bare loop again, {duration_s:.0f} s")
+        bare_after = bare_loop(duration_s, *loop_args)
+        best = bare_best(bare, bare_after)
         out["loop"] = {
             "exoapp": {
                 "late_s": late,
@@ -519,16 +536,18 @@ def run_bench(
                 "stopped_by": summary.get("stopped_by"),
                 "overrun_burst": read_toml(session_dir / "config.toml")["loop"]["overrun_burst"],
             },
-            "bare": bare,
-            "late_p99_ratio": (late["p99"] / bare["late_s"]["p99"]) if bare["late_s"]["p99"] > 0 else None,
-            "missed_beyond_bare": loop["missed"] - bare["missed"],
+            "bare": bare,  # before exoapp's loop
+            "bare_after": bare_after,
+            "bare_best": best,  # the targets' reference
+            "late_p99_ratio": (late["p99"] / best["late_p99_s"]) if best["late_p99_s"] > 0 else None,
+            "missed_beyond_bare": loop["missed"] - best["missed"],
         }
         say(f"bare loop beside a --fast {mode} session (the same load), {duration_s:.0f} s")
         loaded = out["loop"]["bare_under_load"] = bare_loop_under_load(
             duration_s,
             root / "load",
             work,
-            (lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait),
+            loop_args,
         )
         # Information beside the target (which stays against the idle bare loop above).
         out["loop"]["missed_beyond_bare_under_load"] = (
@@ -666,7 +685,9 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     head = ""
     lines.append(f"{head:<40}    p50 us   p99 us  p99.9 us   max us  missed  stalls  apart s")
     loaded = r["loop"].get("bare_under_load") or {}
-    rows = [("exoapp", lo), ("bare loop", bare)]
+    rows = [("exoapp", lo), ("bare loop before it", bare)]
+    if r["loop"].get("bare_after"):
+        rows.append(("bare loop after it", r["loop"]["bare_after"]))
     if "late_s" in loaded:
         rows.append(("bare loop beside the models", loaded))
     for name, d in rows:
@@ -677,6 +698,13 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f" {ep.get('episodes', 0):7d} {'n/a' if apart is None else f'{apart:.2f}':>8}"
         )
     lines.append("  (stalls: misses grouped into episodes; apart: median time between their starts)")
+    best = r["loop"].get("bare_best")
+    if best:
+        lines.append(
+            f"  the targets compare exoapp with the bare loops' best: "
+            f"p99 {us(best['late_p99_s']).strip()} us "
+            f"({best['late_p99_from']}), {best['missed']} missed ({best['missed_from']})"
+        )
     if lo.get("stopped_by") not in (None, "end of session"):
         lines.append(
             f"  the realtime session stopped safely on its own ({lo['stopped_by']}) after "
@@ -687,7 +715,7 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     beyond = r["loop"].get("missed_beyond_bare_under_load")
     if beyond is not None:
         lines.append(
-            f"  missed beyond the idle bare loop's: {r['loop']['missed_beyond_bare']} (the target); "
+            f"  missed beyond the idle bare loops' best: {r['loop']['missed_beyond_bare']} (the target); "
             f"beyond the bare loop's beside the models: {beyond}"
         )
     for name, d in rows:

@@ -182,7 +182,7 @@ def config_cmd(
 @app.command()
 def bench(
     as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False,
-    duration: Annotated[float, typer.Option(help="seconds of realtime control loop (and bare loop)")] = 60.0,
+    duration: Annotated[float, typer.Option(help="seconds of the realtime loop and each bare loop")] = 60.0,
     memory_duration: Annotated[float, typer.Option(help="seconds of the --fast memory session")] = 600.0,
     fast_duration: Annotated[
         float, typer.Option(help="simulated seconds of each --fast real-time-factor session")

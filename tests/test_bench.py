@@ -14,12 +14,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.bench import measured_alone, miss_episodes, table
+from exoapp.bench import bare_best, measured_alone, miss_episodes, table
 from exoapp.cli import app
 from exoapp.config import NO_OVERRUN_STOP
 from exoapp.runtime.clock import MissTrace, _busy_ticks, _steal_ticks, machine_busy_s, machine_steal_s
@@ -79,8 +80,8 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     # which code was measured (a git checkout names its commit)
     if (Path(__file__).resolve().parents[1] / ".git").exists():
         assert re.fullmatch(r"[0-9a-f]{7,40}(\+dirty)?", r["commit"] or ""), r["commit"]
-    # 1. the control loop and the bare loop, in the same run
-    for name in ("exoapp", "bare"):
+    # 1. the control loop and the bare loops before and after it, in the same run
+    for name in ("exoapp", "bare", "bare_after"):
         lo = r["loop"][name]
         assert all(_number(lo["late_s"][k]) for k in ("p50", "p99", "p99_9", "max")), lo
         assert isinstance(lo["missed"], int) and lo["miss_episodes"]["episodes"] <= lo["missed"]
@@ -93,10 +94,13 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert "note" not in loaded, loaded.get("note")
     assert loaded["ticks"] == 2000 and _number(loaded["late_s"]["p99"]) and "--fast" in loaded["load"]
     assert r["loop"]["missed_beyond_bare_under_load"] == r["loop"]["exoapp"]["missed"] - loaded["missed"]
-    # the target itself stays against the idle bare loop
-    missed, idle = r["loop"]["exoapp"]["missed"], r["loop"]["bare"]["missed"]
-    assert r["targets"]["missed_beyond_bare_0"]["value"] == missed - idle
-    ex = r["loop"]["exoapp"]
+    # the targets themselves stay against the idle bare loops, the better of the two per figure
+    ex, before, after = r["loop"]["exoapp"], r["loop"]["bare"], r["loop"]["bare_after"]
+    assert r["loop"]["bare_best"] == bare_best(before, after)
+    fewest_missed = min(before["missed"], after["missed"])
+    assert r["targets"]["missed_beyond_bare_0"]["value"] == ex["missed"] - fewest_missed
+    fewest_p99 = min(before["late_s"]["p99"], after["late_s"]["p99"])
+    assert r["targets"]["late_p99_ratio_max_2"]["value"] == pytest.approx(ex["late_s"]["p99"] / fewest_p99)
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
     assert ex["overrun_burst"] == NO_OVERRUN_STOP["loop"]["overrun_burst"] == 1000  # its config.toml
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
@@ -135,10 +139,25 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     # the readable table of the same result (what `exoapp bench` prints without --json)
     text = table(r, None)
     assert "--fast real-time factor (hold, no models, 3 s)" in text
+    assert "bare loop before it" in text and "bare loop after it" in text
+    assert "the targets compare exoapp with the bare loops' best" in text
     assert ("stopped safely on its own" in text) == (ex["stopped_by"] != "end of session")
     early = {**ex, "stopped_by": "the planner stopped", "ticks": 900}
     stopped = {**r, "loop": {**r["loop"], "exoapp": early}}
     assert "stopped safely on its own (the planner stopped) after 900 ticks" in table(stopped, None)
+
+
+def test_the_targets_take_each_figure_from_the_quieter_bare_loop() -> None:
+    # A host that takes the CPU away during one bare loop must not meet the targets for exoapp:
+    # runs I and L had a bare loop worse than exoapp's own (docs/bench.md).
+    def loop(p99_s: float, missed: int) -> dict[str, Any]:
+        return {"late_s": {"p99": p99_s}, "missed": missed}
+
+    best = bare_best(loop(5e-6, 30), loop(9e-6, 2))
+    assert best == {"late_p99_s": 5e-6, "late_p99_from": "before", "missed": 2, "missed_from": "after"}
+    best = bare_best(loop(1.4e-3, 1893), loop(3e-6, 0))  # the first loop in a minute of steal
+    assert best == {"late_p99_s": 3e-6, "late_p99_from": "after", "missed": 0, "missed_from": "after"}
+    assert bare_best(loop(4e-6, 1), loop(4e-6, 1))["missed_from"] == "before"  # a tie: the first
 
 
 def test_bare_loop_traces_its_misses_when_asked() -> None:
