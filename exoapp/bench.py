@@ -31,7 +31,14 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from exoapp.runtime.clock import MissTrace, WallClock, machine_busy_s, machine_steal_s, thread_run_delay_s
+from exoapp.runtime.clock import (
+    MissTrace,
+    WallClock,
+    machine_busy_s,
+    machine_steal_s,
+    steal_share,
+    thread_run_delay_s,
+)
 from exoapp.versions import package_versions
 
 NOT_YET = "not implemented yet (issue {n})"
@@ -152,6 +159,12 @@ def bare_loop(
         "miss_trace": got["miss_trace"],
         "rt_priority": rt_priority if got["priority"] else 0,
     }
+
+
+# Above this share of the CPU time stolen during a loop (runtime.clock.steal_share), spread over the
+# CPUs, more of its ticks can fall in a stolen moment than the 1 % its p99 figures rest on: those
+# figures then measure the host, not the code (the table says so; docs/bench.md).
+STEAL_SHARE_P99 = 0.01
 
 
 def bare_best(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
@@ -553,6 +566,9 @@ def run_bench(
         out["loop"]["missed_beyond_bare_under_load"] = (
             loop["missed"] - loaded["missed"] if "missed" in loaded else None
         )
+        for one in (out["loop"]["exoapp"], bare, bare_after, loaded):
+            if "ticks" in one:
+                one["steal_share"] = steal_share(one.get("steal_s"), one["ticks"] / lc.rate_hz)
         say("component costs")
         out["components"], out["components_machine"] = measured_alone(component_costs)
         say("--fast real-time factor")
@@ -720,9 +736,11 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         )
     for name, d in rows:
         if d.get("steal_s") is not None:
+            share = d.get("steal_share")
+            pct = "" if share is None else f": {100 * share:.2f} % of the machine's CPU time over it"
             lines.append(
                 f"  {name}: the hypervisor took {d['steal_s'] * 1e3:.0f} ms of CPU from this machine "
-                "during the loop (steal, all CPUs)"
+                f"during the loop (steal, all CPUs{pct})"
             )
         if d.get("run_delay_s") is not None:
             lines.append(
@@ -735,6 +753,13 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
                 f"  {name}: {tr['cpu_bound']} of {tr['misses']} misses waited at least half their "
                 "lateness for a CPU (the rest: blocked or the machine stalled)"
             )
+    host_bound = [name for name, d in rows if (d.get("steal_share") or 0.0) > STEAL_SHARE_P99]
+    if host_bound:
+        lines.append(
+            f"  the host took more than {100 * STEAL_SHARE_P99:.0f} % of the CPU time during: "
+            f"{', '.join(host_bound)}; more of those ticks may fall in a stolen moment than the 1 % a p99 "
+            "rests on, so their p99 figures measure the host, not the code"
+        )
     cu = r["loop"]["exoapp"].get("ctrl_us")
     if cu:
         lines.append(

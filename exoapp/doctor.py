@@ -214,15 +214,8 @@ def _preemption() -> Check:
     return Check("kernel preemption", WARN, detail, fix)
 
 
-def steal_share(steal_s: float | None, uptime_s: float, n_cpus: int) -> float | None:
-    """The hypervisor's share of this machine's CPU time since boot (0..1), None if unknown."""
-    if steal_s is None or uptime_s <= 0 or n_cpus <= 0:
-        return None
-    return steal_s / (uptime_s * n_cpus)
-
-
 def _hypervisor() -> Check:
-    from exoapp.runtime.clock import machine_steal_s
+    from exoapp.runtime.clock import machine_steal_s, steal_share
 
     up = _read("/proc/uptime")
     share = steal_share(machine_steal_s(), float(up.split()[0]) if up else 0.0, os.cpu_count() or 0)

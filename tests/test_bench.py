@@ -23,7 +23,14 @@ from typer.testing import CliRunner
 from exoapp.bench import bare_best, measured_alone, miss_episodes, table
 from exoapp.cli import app
 from exoapp.config import NO_OVERRUN_STOP
-from exoapp.runtime.clock import MissTrace, _busy_ticks, _steal_ticks, machine_busy_s, machine_steal_s
+from exoapp.runtime.clock import (
+    MissTrace,
+    _busy_ticks,
+    _steal_ticks,
+    machine_busy_s,
+    machine_steal_s,
+    steal_share,
+)
 
 STEAL_REPORTED = machine_steal_s() is not None  # Linux's /proc/stat
 
@@ -141,6 +148,19 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert "--fast real-time factor (hold, no models, 3 s)" in text
     assert "bare loop before it" in text and "bare loop after it" in text
     assert "the targets compare exoapp with the bare loops' best" in text
+    for d in (ex, before, after, loaded):  # the hypervisor's share of the CPU time over each loop
+        assert d["steal_share"] == steal_share(d["steal_s"], d["ticks"] / 1000.0)
+    said = "so their p99 figures measure the host, not the code"
+    assert (said in text) == any(
+        d["steal_share"] > 0.01 for d in (ex, before, after, loaded) if d["steal_share"]
+    )
+    quiet = {
+        k: {**d, "steal_share": 0.0} for k, d in r["loop"].items() if isinstance(d, dict) and "ticks" in d
+    }
+    host = {**r, "loop": {**r["loop"], **quiet}}
+    assert said not in table(host, None)
+    host["loop"]["bare_after"] = {**after, "steal_s": 1.8, "steal_share": 0.015}
+    assert "more than 1 % of the CPU time during: bare loop after it; more of" in table(host, None)
     assert ("stopped safely on its own" in text) == (ex["stopped_by"] != "end of session")
     early = {**ex, "stopped_by": "the planner stopped", "ticks": 900}
     stopped = {**r, "loop": {**r["loop"], "exoapp": early}}
@@ -153,6 +173,7 @@ def test_the_targets_take_each_figure_from_the_quieter_bare_loop() -> None:
     def loop(p99_s: float, missed: int) -> dict[str, Any]:
         return {"late_s": {"p99": p99_s}, "missed": missed}
 
+    assert steal_share(1.2, 60.0, n_cpus=2) == pytest.approx(0.01) and steal_share(None, 60.0) is None
     best = bare_best(loop(5e-6, 30), loop(9e-6, 2))
     assert best == {"late_p99_s": 5e-6, "late_p99_from": "before", "missed": 2, "missed_from": "after"}
     best = bare_best(loop(1.4e-3, 1893), loop(3e-6, 0))  # the first loop in a minute of steal

@@ -8,7 +8,8 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from exoapp.cli import app
-from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, preempt_model, run, steal_share, timing_verdict
+from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, preempt_model, run, timing_verdict
+from exoapp.runtime.clock import steal_share
 
 ROOT = Path(__file__).resolve().parents[1]
 

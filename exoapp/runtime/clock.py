@@ -103,6 +103,17 @@ def machine_steal_s() -> float | None:
         return None
 
 
+def steal_share(steal_s: float | None, seconds: float, n_cpus: int | None = None) -> float | None:
+    """The hypervisor's share (0..1) of this machine's CPU time over ``seconds``: ``steal_s`` (from
+    :func:`machine_steal_s`, all CPUs together) over ``seconds`` times the CPUs (``n_cpus``, by
+    default this machine's). None when the steal is unknown or the span or CPU count is not
+    positive."""
+    n = os.cpu_count() if n_cpus is None else n_cpus
+    if steal_s is None or seconds <= 0 or not n or n <= 0:
+        return None
+    return steal_s / (seconds * n)
+
+
 class MissTrace:
     """For each missed deadline: how long the thread waited for a CPU while it waited for that
     deadline (schedstat, read before each sleep and again after a late wake-up).
