@@ -233,6 +233,8 @@ def _hypervisor() -> Check:
 
 def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, rate_hz: float) -> Check:
     """What a bare 1 kHz loop measured now says about a ``--realtime`` session on this machine."""
+    from exoapp.runtime.clock import steal_share
+
     missed = int(bare["missed"])
     run = int(bare["miss_episodes"]["misses_per_episode_max"])
     p99_us = bare["late_s"]["p99"] * 1e6
@@ -240,8 +242,10 @@ def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, 
         f"a bare loop at {rate_hz:.0f} Hz for {duration_s:.0f} s, the control thread's scheduler and "
         f"priority: {missed} missed deadlines, lateness p99 {p99_us:.0f} us"
     )
+    share = steal_share(bare.get("steal_s"), duration_s)  # what no setting here wins back
+    stolen = "" if share is None else f"; the hypervisor took {share:.1%} of the CPU time meanwhile"
     if missed == 0:
-        return Check("loop timing", OK, detail)
+        return Check("loop timing", OK, detail + stolen)
     fix = (
         "rerun when the machine is quiet; run sessions with patients on a dedicated machine (docs/runtime.md)"
     )
@@ -249,7 +253,7 @@ def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, 
         detail += f"; {run} in a row, which stops a realtime session (loop.overrun_burst = {overrun_burst})"
     else:
         detail += f", at most {run} in a row (a realtime session stops at {overrun_burst})"
-    return Check("loop timing", WARN, detail, fix)
+    return Check("loop timing", WARN, detail + stolen, fix)
 
 
 def _timing(duration_s: float = 2.0) -> Check:

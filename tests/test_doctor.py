@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -76,3 +77,7 @@ def test_the_loop_timing_check_says_whether_a_realtime_session_would_stop() -> N
     assert some.status == WARN and "at most 3 in a row" in some.detail and some.fix
     stalls = timing_verdict(bare(300, 25), 20, 2.0, 1000.0)
     assert stalls.status == WARN and "25 in a row, which stops a realtime session" in stalls.detail
+    assert "hypervisor" not in stalls.detail  # the steal not known: not guessed
+    stolen = timing_verdict({**bare(300, 25), "steal_s": 0.08}, 20, 2.0, 1000.0)
+    share = 0.08 / (2.0 * (os.cpu_count() or 1))
+    assert f"the hypervisor took {share:.1%} of the CPU time meanwhile" in stolen.detail
