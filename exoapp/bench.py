@@ -156,6 +156,7 @@ def bare_loop(
         **_miss_figures(late, dt),
         "run_delay_s": got["run_delay_s"],
         "steal_s": got["steal_s"],
+        "steal_share": steal_share(got["steal_s"], n / rate_hz),
         "miss_trace": got["miss_trace"],
         "rt_priority": rt_priority if got["priority"] else 0,
     }
@@ -507,15 +508,14 @@ def run_bench(
     with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
         root = Path(d)
         say(f"bare loop, {duration_s:.0f} s")
-        from exoapp.config import NO_OVERRUN_STOP, AppConfig
+        from exoapp.config import AppConfig, without_overrun_stop
 
         lc = AppConfig().loop
         loop_args = (lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait)
         bare = bare_loop(duration_s, *loop_args)
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
         # The whole duration is measured (config.NO_OVERRUN_STOP); its misses are counted all the same.
-        loop_overrides = {**work["overrides"].get("loop", {}), **NO_OVERRUN_STOP["loop"]}
-        rt_work = {**work, "overrides": {**work["overrides"], "loop": loop_overrides}}
+        rt_work = {**work, "overrides": without_overrun_stop(work["overrides"])}
         summary, _ = session_run(mode, duration_s, True, root / "rt", work=rt_work)
         session_dir = next((root / "rt").iterdir())
         loop = summary["loop"]
@@ -536,6 +536,7 @@ def run_bench(
                 **_miss_figures(late_all, 1.0 / lc.rate_hz),
                 "run_delay_s": summary.get("control_run_delay_s"),
                 "steal_s": summary.get("machine_steal_s"),
+                "steal_share": steal_share(summary.get("machine_steal_s"), summary["ticks"] / lc.rate_hz),
                 "miss_trace": summary.get("miss_trace"),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
@@ -566,9 +567,6 @@ def run_bench(
         out["loop"]["missed_beyond_bare_under_load"] = (
             loop["missed"] - loaded["missed"] if "missed" in loaded else None
         )
-        for one in (out["loop"]["exoapp"], bare, bare_after, loaded):
-            if "ticks" in one:
-                one["steal_share"] = steal_share(one.get("steal_s"), one["ticks"] / lc.rate_hz)
         say("component costs")
         out["components"], out["components_machine"] = measured_alone(component_costs)
         say("--fast real-time factor")

@@ -645,6 +645,11 @@ def load_config(path: Path | None = None, overrides: dict[str, Any] | None = Non
     return cfg
 
 
+def without_overrun_stop(overrides: dict[str, Any]) -> dict[str, Any]:
+    """``overrides`` with :data:`NO_OVERRUN_STOP` merged in (its other loop settings kept)."""
+    return _merge(overrides, NO_OVERRUN_STOP)
+
+
 def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     out = dict(a)
     for k, v in b.items():

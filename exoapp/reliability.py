@@ -215,11 +215,11 @@ def _stream_dropout(case: FaultCase, root: Path) -> Path:
 
 
 def _overrides(case: FaultCase, realtime: bool) -> dict[str, Any]:
-    from exoapp.config import NO_OVERRUN_STOP
+    from exoapp.config import without_overrun_stop
 
     if not realtime or case.measures_overrun:
         return dict(case.overrides)
-    return {**case.overrides, "loop": {**case.overrides.get("loop", {}), **NO_OVERRUN_STOP["loop"]}}
+    return without_overrun_stop(case.overrides)
 
 
 def _run_in_process(case: FaultCase, root: Path, backend: str = "sim") -> Path:

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from exoapp.config import NO_OVERRUN_STOP
+from exoapp.config import without_overrun_stop
 from exoapp.errors import ExoappError
 from exoapp.runtime.session import RunOptions, run_session
 from exoapp.runtime.worker_proc import Mailbox, ProcessWorker
@@ -32,8 +32,7 @@ REALTIME_TRIES = 3
 def run_realtime(opts: RunOptions) -> tuple[Path, dict[str, Any]]:
     """Run a realtime session; rerun it while it stopped on a host-timing rule (above)."""
     why: list[str] = []
-    loop = {**opts.overrides.get("loop", {}), **NO_OVERRUN_STOP["loop"]}
-    opts = dataclasses.replace(opts, overrides={**opts.overrides, "loop": loop})
+    opts = dataclasses.replace(opts, overrides=without_overrun_stop(opts.overrides))
     for i in range(REALTIME_TRIES):
         o = dataclasses.replace(opts, sessions_dir=Path(opts.sessions_dir) / f"try{i}")
         path = run_session(o)
