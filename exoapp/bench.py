@@ -124,7 +124,7 @@ def bare_loop(
         for k in range(n):
             d = t0 + k * dt
             if trace is not None:
-                trace.mark()
+                trace.mark(d - clock.now())
             clock.sleep_until(d)
             late[k] = lk = clock.now() - d
             if trace is not None and lk > half:
@@ -748,8 +748,10 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         tr = d.get("miss_trace")
         if tr:
             lines.append(
-                f"  {name}: {tr['cpu_bound']} of {tr['misses']} misses waited at least half their "
-                "lateness for a CPU (the rest: blocked or the machine stalled)"
+                f"  {name}: {tr['misses']} missed: {tr['cpu_bound']} waited at least half their lateness for "
+                f"a CPU, {tr.get('after_late', 0)} came after a late or long tick, "
+                f"{tr.get('blocked_again', 0)} woke and blocked again (a lock, such as the GIL); the rest "
+                "woke once, late (the timer, or the machine stalled)"
             )
     host_bound = [name for name, d in rows if (d.get("steal_share") or 0.0) > STEAL_SHARE_P99]
     if host_bound:

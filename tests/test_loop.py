@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -164,28 +166,83 @@ def test_miss_trace_records_each_missed_tick_and_its_cpu_wait() -> None:
     tr = stats.miss_trace
     assert tr is not None and stats.run_delay_s is not None and stats.run_delay_s >= 0.0
     assert tr["misses"] == stats.missed == 3 and tr["cpu_bound"] == 0
+    # The delays are injected into ticks 100 and 700: the misses after them had no time to sleep.
+    assert tr["after_late"] == 3 and tr["blocked_again"] == 0
     assert [m["tick"] for m in tr["first"]] == [101, 102, 701]
     np.testing.assert_allclose([m["late_s"] for m in tr["first"]], [2.4e-3, 1.4e-3, 0.7e-3], atol=1e-9)
     assert all(0.0 <= m["cpu_wait_s"] < 1e-3 for m in tr["first"])
 
 
-def test_miss_trace_counts_a_miss_as_cpu_bound_by_its_wait() -> None:
+def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
     from exoapp.runtime.clock import MissTrace
 
-    tr = MissTrace(keep=1)
+    tr = MissTrace(keep=3)
     assert tr.available  # Linux: /proc/thread-self/schedstat
-    reads = iter([0, 900_000, 0, 100_000])  # ns: a 0.9 ms wait, then a 0.1 ms one
-    tr._read_ns = lambda: next(reads)  # type: ignore[method-assign]
-    tr.mark()
+    # (run delay ns, times put on a CPU) before each sleep and after each late wake-up
+    reads = iter([(0, 10), (900_000, 11), (0, 20), (100_000, 27), (0, 30), (100_000, 31), (0, 40), (0, 42)])
+    tr._read = lambda: next(reads)  # type: ignore[method-assign]
+    tr.mark(0.9e-3)
     tr.miss(5, 1.2e-3)  # waited 0.9 of 1.2 ms late: the CPU was taken
-    tr.mark()
-    tr.miss(9, 1.2e-3)  # waited 0.1 ms: blocked or a machine stall
+    tr.mark(0.9e-3)
+    tr.miss(9, 1.2e-3)  # 0.1 ms wait, put on a CPU 7 times: woke and blocked again (a lock)
+    tr.mark(0.9e-3)
+    tr.miss(12, 1.2e-3)  # 0.1 ms wait, put on a CPU once: woken late, or a machine stall
+    tr.mark(-0.3e-3)
+    tr.miss(13, 0.6e-3)  # its deadline had passed before the sleep: the tick before ran long
     out = tr.close()
     assert out == {
-        "misses": 2,
+        "misses": 4,
         "cpu_bound": 1,
-        "first": [{"tick": 5, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(9e-4)}],
+        "blocked_again": 1,
+        "after_late": 1,
+        "first": [
+            {"tick": 5, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(9e-4), "on_cpu": 1},
+            {"tick": 9, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 7},
+            {"tick": 12, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 1},
+        ],
     }
+
+
+def test_miss_trace_sees_a_thread_wait_for_the_gil() -> None:
+    """The real schedstat: a thread whose sleep ends while another thread holds the GIL in one C
+    call (no switch interval interrupts it) is put on a CPU again and again as it waits in slices
+    of the switch interval, with little CPU wait; one that sleeps alone is put on a CPU once."""
+    import re
+    import sys
+    import threading
+
+    from exoapp.runtime.clock import MissTrace
+
+    got: dict[str, tuple[int, int]] = {}
+    started = threading.Event()
+
+    def sleeper(name: str) -> None:
+        tr = MissTrace()
+        tr.mark(0.05)
+        started.set()
+        time.sleep(0.05)
+        tr.miss(0, 1.0)
+        got[name] = (tr.blocked_again, tr.first[0][3])
+        tr.close()
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(2e-4)
+    try:
+        alone = threading.Thread(target=sleeper, args=("alone",))
+        alone.start()
+        alone.join()
+        started.clear()
+        held = threading.Thread(target=sleeper, args=("held",))
+        held.start()
+        started.wait()
+        # One C call that keeps the GIL for about 0.3 s past the sleep's end: a regex that
+        # backtracks through every way of splitting 32 characters.
+        re.match(r"(a|aa)*c", "a" * 32)
+        held.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert got["alone"][1] <= 2
+    assert got["held"][0] == 1 and got["held"][1] >= 10, got
 
 
 def test_an_estop_latched_after_apply_stops_that_ticks_command() -> None:

@@ -51,6 +51,11 @@ def _run_delay_ns(schedstat: bytes) -> int:
     return int(schedstat.split()[1])
 
 
+def _delay_and_slices(schedstat: bytes) -> tuple[int, int]:
+    f = schedstat.split()
+    return int(f[1]), int(f[2])
+
+
 def thread_run_delay_s() -> float | None:
     """Time the calling thread has spent runnable but waiting for a CPU (Linux schedstat), or None.
 
@@ -116,11 +121,16 @@ def steal_share(steal_s: float | None, seconds: float, n_cpus: int | None = None
 
 class MissTrace:
     """For each missed deadline: how long the thread waited for a CPU while it waited for that
-    deadline (schedstat, read before each sleep and again after a late wake-up).
+    deadline, and how many times it was put on a CPU meanwhile (schedstat, read before each sleep
+    and again after a late wake-up).
 
-    A miss with little CPU wait was the thread blocked past its deadline (the timer, a lock) or
-    the whole machine stalled, which the guest kernel cannot see; one with a CPU wait near its
-    lateness was the CPU taken by another thread. Opt-in (``loop.trace_cpu_wait``): the read
+    A thread that sleeps to its deadline and runs on is put on a CPU once. A miss with a CPU wait
+    near its lateness was the CPU taken by another thread. A miss put on a CPU more than once with
+    little CPU wait woke and blocked again before it could run on: a lock, such as the GIL held by
+    another thread of the process (CPython waits for it in slices of the switch interval). A miss
+    with neither was the thread woken late (its timer) or the whole machine stalled, which the
+    guest kernel cannot see. A miss whose deadline had passed before it could sleep came after a
+    late or long tick: the stall began before it. Opt-in (``loop.trace_cpu_wait``): the read
     before each sleep costs a microsecond or two a tick. Create and use it in the traced thread.
     """
 
@@ -130,9 +140,12 @@ class MissTrace:
         self.keep = keep
         self.misses = 0
         self.cpu_bound = 0  # misses where the CPU wait was at least half the lateness
-        self.first: list[tuple[int, float, float]] = []  # (tick, late s, CPU wait s)
+        self.blocked_again = 0  # misses that slept, were put on a CPU more than once, not CPU-bound
+        self.after_late = 0  # misses whose deadline had passed before the sleep
+        self.first: list[tuple[int, float, float, int]] = []  # (tick, late s, CPU wait s, slices)
         self._fd = -1
-        self._before = 0
+        self._before = (0, 0)
+        self._ahead_s = 0.0
         with contextlib.suppress(OSError):
             self._fd = os.open(_SCHEDSTAT, os.O_RDONLY)
 
@@ -140,24 +153,31 @@ class MissTrace:
     def available(self) -> bool:
         return self._fd >= 0
 
-    def _read_ns(self) -> int:
-        return _run_delay_ns(os.pread(self._fd, 64, 0))
+    def _read(self) -> tuple[int, int]:
+        return _delay_and_slices(os.pread(self._fd, 64, 0))
 
-    def mark(self) -> None:
-        """Call just before sleeping until the deadline."""
+    def mark(self, ahead_s: float) -> None:
+        """Call just before sleeping until the deadline, ``ahead_s`` before it (negative: passed)."""
         if self._fd >= 0:
-            self._before = self._read_ns()
+            self._before = self._read()
+            self._ahead_s = ahead_s
 
     def miss(self, tick: int, late_s: float) -> None:
         """Call after a wake-up late by more than half a period."""
         if self._fd < 0:
             return
-        wait = (self._read_ns() - self._before) * 1e-9
+        delay, slices = self._read()
+        wait = (delay - self._before[0]) * 1e-9
+        on_cpu = slices - self._before[1]  # times the thread was put on a CPU since mark()
         self.misses += 1
         if wait >= 0.5 * late_s:
             self.cpu_bound += 1
+        elif self._ahead_s <= 0.0:
+            self.after_late += 1
+        elif on_cpu > 1:
+            self.blocked_again += 1
         if len(self.first) < self.keep:
-            self.first.append((tick, late_s, wait))
+            self.first.append((tick, late_s, wait, on_cpu))
 
     def close(self) -> dict[str, object] | None:
         """The summary (None where schedstat is not available); closes the file."""
@@ -168,7 +188,11 @@ class MissTrace:
         return {
             "misses": self.misses,
             "cpu_bound": self.cpu_bound,
-            "first": [{"tick": k, "late_s": late, "cpu_wait_s": w} for k, late, w in self.first],
+            "blocked_again": self.blocked_again,
+            "after_late": self.after_late,
+            "first": [
+                {"tick": k, "late_s": late, "cpu_wait_s": w, "on_cpu": n} for k, late, w, n in self.first
+            ],
         }
 
 

@@ -196,7 +196,7 @@ class ControlLoop:
             while k < n_total:
                 deadline = t0 + k * dt
                 if trace is not None:
-                    trace.mark()
+                    trace.mark(deadline - clock.now())
                 clock.sleep_until(deadline)
                 wake = clock.now()
                 w0 = perf()
