@@ -749,9 +749,9 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         if tr:
             lines.append(
                 f"  {name}: {tr['misses']} missed: {tr['cpu_bound']} waited at least half their lateness for "
-                f"a CPU, {tr.get('after_late', 0)} came after a late or long tick, "
-                f"{tr.get('blocked_again', 0)} woke and blocked again (a lock, such as the GIL); the rest "
-                "woke once, late (the timer, or the machine stalled)"
+                f"a CPU, {tr.get('blocked_again', 0)} were put on a CPU again with little wait (blocked: a "
+                f"lock, such as the GIL), {tr.get('after_late', 0)} came after a tick that ran long or late "
+                "on its CPU; the rest woke once, late (the timer, or the machine stalled)"
             )
     host_bound = [name for name, d in rows if (d.get("steal_share") or 0.0) > STEAL_SHARE_P99]
     if host_bound:

@@ -166,8 +166,11 @@ def test_miss_trace_records_each_missed_tick_and_its_cpu_wait() -> None:
     tr = stats.miss_trace
     assert tr is not None and stats.run_delay_s is not None and stats.run_delay_s >= 0.0
     assert tr["misses"] == stats.missed == 3 and tr["cpu_bound"] == 0
-    # The delays are injected into ticks 100 and 700: the misses after them had no time to sleep.
-    assert tr["after_late"] == 3 and tr["blocked_again"] == 0
+    # The delays are injected into ticks 100 and 700: the misses after them had no time to sleep,
+    # and are judged over the tick before (after_late, or blocked_again should the OS have
+    # preempted this thread there).
+    assert [m["slept"] for m in tr["first"]] == [False, False, False]
+    assert tr["after_late"] + tr["blocked_again"] == 3
     assert [m["tick"] for m in tr["first"]] == [101, 102, 701]
     np.testing.assert_allclose([m["late_s"] for m in tr["first"]], [2.4e-3, 1.4e-3, 0.7e-3], atol=1e-9)
     assert all(0.0 <= m["cpu_wait_s"] < 1e-3 for m in tr["first"])
@@ -176,10 +179,10 @@ def test_miss_trace_records_each_missed_tick_and_its_cpu_wait() -> None:
 def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
     from exoapp.runtime.clock import MissTrace
 
-    tr = MissTrace(keep=3)
+    tr = MissTrace(keep=5)
     assert tr.available  # Linux: /proc/thread-self/schedstat
-    # (run delay ns, times put on a CPU) before each sleep and after each late wake-up
-    reads = iter([(0, 10), (900_000, 11), (0, 20), (100_000, 27), (0, 30), (100_000, 31), (0, 40), (0, 42)])
+    # (run delay ns, times put on a CPU): read at each mark, then after each late wake-up
+    reads = iter([(0, 10), (900_000, 11), (0, 20), (100_000, 27), (0, 30), (100_000, 31)] + [(0, 40)] * 4)
     tr._read = lambda: next(reads)  # type: ignore[method-assign]
     tr.mark(0.9e-3)
     tr.miss(5, 1.2e-3)  # waited 0.9 of 1.2 ms late: the CPU was taken
@@ -188,17 +191,23 @@ def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
     tr.mark(0.9e-3)
     tr.miss(12, 1.2e-3)  # 0.1 ms wait, put on a CPU once: woken late, or a machine stall
     tr.mark(-0.3e-3)
-    tr.miss(13, 0.6e-3)  # its deadline had passed before the sleep: the tick before ran long
+    # Its deadline had passed before the sleep; tick 12, after its wake, was put on a CPU
+    # 40 - 30 - 1 = 9 more times during its work: it blocked.
+    tr.miss(13, 0.6e-3)
+    tr.mark(-0.2e-3)
+    tr.miss(14, 0.6e-3)  # tick 13 never left its CPU: it ran long, or carried the lateness
     out = tr.close()
     assert out == {
-        "misses": 4,
+        "misses": 5,
         "cpu_bound": 1,
-        "blocked_again": 1,
+        "blocked_again": 2,
         "after_late": 1,
         "first": [
-            {"tick": 5, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(9e-4), "on_cpu": 1},
-            {"tick": 9, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 7},
-            {"tick": 12, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 1},
+            {"tick": 5, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(9e-4), "on_cpu": 1, "slept": True},
+            {"tick": 9, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 7, "slept": True},
+            {"tick": 12, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 1, "slept": True},
+            {"tick": 13, "late_s": 0.6e-3, "cpu_wait_s": 0.0, "on_cpu": 9, "slept": False},
+            {"tick": 14, "late_s": 0.6e-3, "cpu_wait_s": 0.0, "on_cpu": 0, "slept": False},
         ],
     }
 

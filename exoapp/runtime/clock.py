@@ -120,17 +120,22 @@ def steal_share(steal_s: float | None, seconds: float, n_cpus: int | None = None
 
 
 class MissTrace:
-    """For each missed deadline: how long the thread waited for a CPU while it waited for that
-    deadline, and how many times it was put on a CPU meanwhile (schedstat, read before each sleep
-    and again after a late wake-up).
+    """For each missed deadline: how long the thread waited for a CPU, and how many times it was
+    put on a CPU, while it waited for that deadline (schedstat, read before each sleep and again
+    after a late wake-up).
 
     A thread that sleeps to its deadline and runs on is put on a CPU once. A miss with a CPU wait
-    near its lateness was the CPU taken by another thread. A miss put on a CPU more than once with
-    little CPU wait woke and blocked again before it could run on: a lock, such as the GIL held by
-    another thread of the process (CPython waits for it in slices of the switch interval). A miss
-    with neither was the thread woken late (its timer) or the whole machine stalled, which the
-    guest kernel cannot see. A miss whose deadline had passed before it could sleep came after a
-    late or long tick: the stall began before it. Opt-in (``loop.trace_cpu_wait``): the read
+    near its lateness was the CPU taken by another thread (``cpu_bound``). One put on a CPU more
+    than once with little CPU wait woke and blocked again before it could run on: a lock, such as
+    the GIL held by another thread of the process, which CPython waits for in slices of the switch
+    interval (``blocked_again``). One with neither was woken late (its timer) or the whole machine
+    stalled, which the guest kernel cannot see.
+
+    A miss whose deadline had passed before it could sleep (``slept`` false) is judged over the
+    tick before it instead, from that tick's read before its sleep: its CPU wait, and the times it
+    was put on a CPU during its work (the wake from its own sleep not counted). Put on a CPU there,
+    the tick before was preempted or blocked (a lock, the GIL); neither, it ran long on its CPU or
+    carried an earlier tick's lateness (``after_late``). Opt-in (``loop.trace_cpu_wait``): the read
     before each sleep costs a microsecond or two a tick. Create and use it in the traced thread.
     """
 
@@ -139,13 +144,13 @@ class MissTrace:
     def __init__(self, keep: int = KEEP) -> None:
         self.keep = keep
         self.misses = 0
-        self.cpu_bound = 0  # misses where the CPU wait was at least half the lateness
-        self.blocked_again = 0  # misses that slept, were put on a CPU more than once, not CPU-bound
-        self.after_late = 0  # misses whose deadline had passed before the sleep
-        self.first: list[tuple[int, float, float, int]] = []  # (tick, late s, CPU wait s, slices)
+        self.cpu_bound = 0  # CPU wait at least half the lateness
+        self.blocked_again = 0  # put on a CPU again with little CPU wait: blocked (a lock)
+        self.after_late = 0  # never slept, and the tick before neither waited nor blocked
+        self.first: list[tuple[int, float, float, int, bool]] = []  # tick, late, wait, on CPU, slept
         self._fd = -1
-        self._before = (0, 0)
-        self._ahead_s = 0.0
+        self._mark = (0, 0, 0.0)  # run delay ns, times put on a CPU, ahead s: at this tick's mark
+        self._mark_before = (0, 0, 0.0)  # the same at the tick before's
         with contextlib.suppress(OSError):
             self._fd = os.open(_SCHEDSTAT, os.O_RDONLY)
 
@@ -159,25 +164,32 @@ class MissTrace:
     def mark(self, ahead_s: float) -> None:
         """Call just before sleeping until the deadline, ``ahead_s`` before it (negative: passed)."""
         if self._fd >= 0:
-            self._before = self._read()
-            self._ahead_s = ahead_s
+            self._mark_before = self._mark
+            self._mark = (*self._read(), ahead_s)
 
     def miss(self, tick: int, late_s: float) -> None:
         """Call after a wake-up late by more than half a period."""
         if self._fd < 0:
             return
         delay, slices = self._read()
-        wait = (delay - self._before[0]) * 1e-9
-        on_cpu = slices - self._before[1]  # times the thread was put on a CPU since mark()
+        slept = self._mark[2] > 0.0
+        if slept:  # the sleep toward this deadline
+            wait_ns, on_cpu = delay - self._mark[0], slices - self._mark[1]
+            blocked = on_cpu > 1
+        else:  # the tick before: from its mark, without the wake from its own sleep
+            d0, n0, ahead0 = self._mark_before
+            wait_ns, on_cpu = delay - d0, slices - n0 - (1 if ahead0 > 0.0 else 0)
+            blocked = on_cpu > 0
+        wait = wait_ns * 1e-9
         self.misses += 1
         if wait >= 0.5 * late_s:
             self.cpu_bound += 1
-        elif self._ahead_s <= 0.0:
-            self.after_late += 1
-        elif on_cpu > 1:
+        elif blocked:
             self.blocked_again += 1
+        elif not slept:
+            self.after_late += 1
         if len(self.first) < self.keep:
-            self.first.append((tick, late_s, wait, on_cpu))
+            self.first.append((tick, late_s, wait, on_cpu, slept))
 
     def close(self) -> dict[str, object] | None:
         """The summary (None where schedstat is not available); closes the file."""
@@ -191,7 +203,8 @@ class MissTrace:
             "blocked_again": self.blocked_again,
             "after_late": self.after_late,
             "first": [
-                {"tick": k, "late_s": late, "cpu_wait_s": w, "on_cpu": n} for k, late, w, n in self.first
+                {"tick": k, "late_s": late, "cpu_wait_s": w, "on_cpu": n, "slept": sl}
+                for k, late, w, n, sl in self.first
             ],
         }
 
