@@ -227,9 +227,9 @@ def test_miss_trace_sees_a_thread_wait_for_the_gil() -> None:
 
     def sleeper(name: str) -> None:
         tr = MissTrace()
-        tr.mark(0.05)
+        tr.mark(0.1)
         started.set()
-        time.sleep(0.05)
+        time.sleep(0.1)
         tr.miss(0, 1.0)
         got[name] = (tr.blocked_again, tr.first[0][3])
         tr.close()
@@ -244,9 +244,9 @@ def test_miss_trace_sees_a_thread_wait_for_the_gil() -> None:
         held = threading.Thread(target=sleeper, args=("held",))
         held.start()
         started.wait()
-        # One C call that keeps the GIL for about 0.3 s past the sleep's end: a regex that
-        # backtracks through every way of splitting 32 characters.
-        re.match(r"(a|aa)*c", "a" * 32)
+        # One C call that keeps the GIL for about 0.4 s past the sleep's end: a regex that
+        # backtracks through every way of splitting 33 characters.
+        re.match(r"(a|aa)*c", "a" * 33)
         held.join()
     finally:
         sys.setswitchinterval(old)
