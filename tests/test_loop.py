@@ -181,8 +181,23 @@ def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
 
     tr = MissTrace(keep=5)
     assert tr.available  # Linux: /proc/thread-self/schedstat
-    # (run delay ns, times put on a CPU): read at each mark, then after each late wake-up
-    reads = iter([(0, 10), (900_000, 11), (0, 20), (100_000, 27), (0, 30), (100_000, 31)] + [(0, 40)] * 4)
+    # (run delay ns, times put on a CPU), as the thread's counters run: at each mark, then after
+    # each late wake-up
+    reads = iter(
+        [
+            (0, 10),
+            (900_000, 11),
+            (900_000, 20),
+            (1_000_000, 27),
+            (1_000_000, 30),
+            (1_100_000, 31),
+            (1_100_000, 40),
+            (1_100_000, 40),
+            (1_100_000, 50),
+            (1_100_000, 51),
+            (1_100_000, 51),
+        ]
+    )
     tr._read = lambda: next(reads)  # type: ignore[method-assign]
     tr.mark(0.9e-3)
     tr.miss(5, 1.2e-3)  # waited 0.9 of 1.2 ms late: the CPU was taken
@@ -191,11 +206,14 @@ def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
     tr.mark(0.9e-3)
     tr.miss(12, 1.2e-3)  # 0.1 ms wait, put on a CPU once: woken late, or a machine stall
     tr.mark(-0.3e-3)
-    # Its deadline had passed before the sleep; tick 12, after its wake, was put on a CPU
-    # 40 - 30 - 1 = 9 more times during its work: it blocked.
+    # Its deadline had passed before the sleep. Tick 12 missed too, so its work is counted from
+    # its late wake-up: put on a CPU 40 - 31 = 9 times, it blocked.
     tr.miss(13, 0.6e-3)
+    tr.mark(0.5e-3)  # tick 19, on time
     tr.mark(-0.2e-3)
-    tr.miss(14, 0.6e-3)  # tick 13 never left its CPU: it ran long, or carried the lateness
+    # Tick 19 did not miss: from its mark, less the wake from its sleep, 51 - 50 - 1 = 0. It never
+    # left its CPU: it ran long.
+    tr.miss(20, 0.6e-3)
     out = tr.close()
     assert out == {
         "misses": 5,
@@ -207,7 +225,7 @@ def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
             {"tick": 9, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 7, "slept": True},
             {"tick": 12, "late_s": 1.2e-3, "cpu_wait_s": pytest.approx(1e-4), "on_cpu": 1, "slept": True},
             {"tick": 13, "late_s": 0.6e-3, "cpu_wait_s": 0.0, "on_cpu": 9, "slept": False},
-            {"tick": 14, "late_s": 0.6e-3, "cpu_wait_s": 0.0, "on_cpu": 0, "slept": False},
+            {"tick": 20, "late_s": 0.6e-3, "cpu_wait_s": 0.0, "on_cpu": 0, "slept": False},
         ],
     }
 

@@ -132,8 +132,9 @@ class MissTrace:
     stalled, which the guest kernel cannot see.
 
     A miss whose deadline had passed before it could sleep (``slept`` false) is judged over the
-    tick before it instead, from that tick's read before its sleep: its CPU wait, and the times it
-    was put on a CPU during its work (the wake from its own sleep not counted). Put on a CPU there,
+    tick before it instead: its CPU wait, and the times it was put on a CPU during its work (from
+    its late wake-up when it missed too, else from its read before its sleep, the wake from that
+    sleep not counted). Put on a CPU there,
     the tick before was preempted or blocked (a lock, the GIL); neither, it ran long on its CPU or
     carried an earlier tick's lateness (``after_late``). Opt-in (``loop.trace_cpu_wait``): the read
     before each sleep costs a microsecond or two a tick. Create and use it in the traced thread.
@@ -151,6 +152,7 @@ class MissTrace:
         self._fd = -1
         self._mark = (0, 0, 0.0)  # run delay ns, times put on a CPU, ahead s: at this tick's mark
         self._mark_before = (0, 0, 0.0)  # the same at the tick before's
+        self._wake = (0, 0, -2)  # run delay ns, times put on a CPU, tick: at the last late wake-up
         with contextlib.suppress(OSError):
             self._fd = os.open(_SCHEDSTAT, os.O_RDONLY)
 
@@ -176,10 +178,15 @@ class MissTrace:
         if slept:  # the sleep toward this deadline
             wait_ns, on_cpu = delay - self._mark[0], slices - self._mark[1]
             blocked = on_cpu > 1
-        else:  # the tick before: from its mark, without the wake from its own sleep
-            d0, n0, ahead0 = self._mark_before
-            wait_ns, on_cpu = delay - d0, slices - n0 - (1 if ahead0 > 0.0 else 0)
+        else:  # the tick before's work: from its late wake-up, or from its mark less its wake
+            if self._wake[2] == tick - 1:
+                d0, n0, woke = self._wake[0], self._wake[1], 0
+            else:
+                d0, n0, ahead0 = self._mark_before
+                woke = 1 if ahead0 > 0.0 else 0
+            wait_ns, on_cpu = delay - d0, slices - n0 - woke
             blocked = on_cpu > 0
+        self._wake = (delay, slices, tick)
         wait = wait_ns * 1e-9
         self.misses += 1
         if wait >= 0.5 * late_s:
