@@ -47,11 +47,8 @@ class WallClock:
 _SCHEDSTAT = "/proc/thread-self/schedstat"  # "<on-CPU ns> <run-delay ns> <timeslices>"
 
 
-def _run_delay_ns(schedstat: bytes) -> int:
-    return int(schedstat.split()[1])
-
-
 def _delay_and_slices(schedstat: bytes) -> tuple[int, int]:
+    """Run delay (ns) and times put on a CPU, from a schedstat line."""
     f = schedstat.split()
     return int(f[1]), int(f[2])
 
@@ -65,7 +62,7 @@ def thread_run_delay_s() -> float | None:
     """
     try:
         with open(_SCHEDSTAT, "rb") as f:
-            return _run_delay_ns(f.read()) * 1e-9
+            return _delay_and_slices(f.read())[0] * 1e-9
     except (OSError, ValueError, IndexError):
         return None
 
@@ -134,10 +131,10 @@ class MissTrace:
     A miss whose deadline had passed before it could sleep (``slept`` false) is judged over the
     tick before it instead: its CPU wait, and the times it was put on a CPU during its work (from
     its late wake-up when it missed too, else from its read before its sleep, the wake from that
-    sleep not counted). Put on a CPU there,
-    the tick before was preempted or blocked (a lock, the GIL); neither, it ran long on its CPU or
-    carried an earlier tick's lateness (``after_late``). Opt-in (``loop.trace_cpu_wait``): the read
-    before each sleep costs a microsecond or two a tick. Create and use it in the traced thread.
+    sleep not counted). Put on a CPU there, the tick before was preempted or blocked (a lock, the
+    GIL); neither, it ran long on its CPU or carried an earlier tick's lateness (``after_late``).
+    Opt-in (``loop.trace_cpu_wait``): the read before each sleep costs a microsecond or two a
+    tick. Create and use it in the traced thread.
     """
 
     KEEP = 200  # misses listed one by one in the summary; the count covers them all
