@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from exoapp.runtime.clock import machine_steal_s, steal_share
 from exoapp.versions import DEPENDENCIES
 
 OK, WARN, FAIL = "ok", "warn", "FAIL"
@@ -215,8 +216,6 @@ def _preemption() -> Check:
 
 
 def _hypervisor() -> Check:
-    from exoapp.runtime.clock import machine_steal_s, steal_share
-
     up = _read("/proc/uptime")
     share = steal_share(machine_steal_s(), float(up.split()[0]) if up else 0.0, os.cpu_count() or 0)
     if share is None:
@@ -233,8 +232,6 @@ def _hypervisor() -> Check:
 
 def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, rate_hz: float) -> Check:
     """What a bare 1 kHz loop measured now says about a ``--realtime`` session on this machine."""
-    from exoapp.runtime.clock import steal_share
-
     missed = int(bare["missed"])
     run = int(bare["miss_episodes"]["misses_per_episode_max"])
     p99_us = bare["late_s"]["p99"] * 1e6
