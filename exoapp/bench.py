@@ -16,6 +16,7 @@ so a regression shows against the last run on the same machine.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import gc
 import json
@@ -25,7 +26,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -34,6 +35,7 @@ import numpy as np
 from exoapp.runtime.clock import (
     MissTrace,
     WallClock,
+    hold_cpu_latency,
     machine_busy_s,
     machine_steal_s,
     steal_share,
@@ -94,10 +96,12 @@ def bare_loop(
     switch_interval_s: float = 2e-4,
     rt_priority: int = 0,
     trace_cpu_wait: bool = False,
+    cpu_latency_us: int = -1,
 ) -> dict[str, Any]:
     """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else, at the
-    same SCHED_FIFO priority as the control thread (with ``trace_cpu_wait``, the same per-miss
-    trace as the control loop's ``loop.trace_cpu_wait``)."""
+    same SCHED_FIFO priority as the control thread, holding the same CPU wake-up latency request
+    (``cpu_latency_us``, -1 for none; with ``trace_cpu_wait``, the same per-miss trace as the
+    control loop's ``loop.trace_cpu_wait``)."""
     clock = WallClock(spin_s)
     dt = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
@@ -108,6 +112,7 @@ def bare_loop(
         "run_delay_s": None,
         "steal_s": None,
         "miss_trace": None,
+        "cpu_latency": None,
     }
     half = 0.5 * dt
 
@@ -119,17 +124,19 @@ def bare_loop(
             except (PermissionError, OSError):
                 pass
         trace = MissTrace() if trace_cpu_wait else None
-        rd0, steal0 = thread_run_delay_s(), machine_steal_s()
-        t0 = clock.now()
-        for k in range(n):
-            d = t0 + k * dt
-            if trace is not None:
-                trace.mark(d - clock.now())
-            clock.sleep_until(d)
-            late[k] = lk = clock.now() - d
-            if trace is not None and lk > half:
-                trace.miss(k, lk)
-        rd1, steal1 = thread_run_delay_s(), machine_steal_s()
+        with hold_cpu_latency(None if cpu_latency_us < 0 else cpu_latency_us) as hold:
+            got["cpu_latency"] = hold
+            rd0, steal0 = thread_run_delay_s(), machine_steal_s()
+            t0 = clock.now()
+            for k in range(n):
+                d = t0 + k * dt
+                if trace is not None:
+                    trace.mark(d - clock.now())
+                clock.sleep_until(d)
+                late[k] = lk = clock.now() - d
+                if trace is not None and lk > half:
+                    trace.miss(k, lk)
+            rd1, steal1 = thread_run_delay_s(), machine_steal_s()
         got["steal_s"] = None if steal0 is None or steal1 is None else steal1 - steal0
         if trace is not None:
             got["miss_trace"] = trace.close()
@@ -159,6 +166,9 @@ def bare_loop(
         "steal_share": steal_share(got["steal_s"], n / rate_hz),
         "miss_trace": got["miss_trace"],
         "rt_priority": rt_priority if got["priority"] else 0,
+        # the request in force during the loop (None: none asked, or refused: see the error)
+        "cpu_latency_us": hold.max_us if (hold := got["cpu_latency"]) is not None and hold.held else None,
+        "cpu_latency_error": hold.error if hold is not None else None,
     }
 
 
@@ -183,13 +193,13 @@ def bare_best(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def bare_loop_under_load(
-    duration_s: float, root: Path, work: dict[str, Any], loop_args: tuple[Any, ...], startup_s: float = 120.0
-) -> dict[str, Any]:
-    """The bare loop again, while a ``--fast`` session of the same workload runs in another process
-    (its control thread, the predictor and the detector inline: about one core busy, plus its
-    recorder). Not a target: it shows what this machine gives its idle-spinning loop while the
-    models load it, to set beside exoapp's own loop (docs/runtime.md, "Missed deadlines")."""
+@contextlib.contextmanager
+def fast_load(root: Path, work: dict[str, Any], startup_s: float = 120.0) -> Iterator[dict[str, str | None]]:
+    """A ``--fast`` session of ``work`` in another process while the block runs (its control
+    thread, the predictor and the detector inline: about one core busy, plus its recorder). Yields,
+    once that session's control loop runs (its first Parquet part), its ``command`` and ``failed``:
+    None, or why it never started (the block runs all the same: skip it then). Stopped safely at
+    the end; its files stay under ``root``."""
     import signal
     import subprocess
 
@@ -208,23 +218,37 @@ def bare_loop_under_load(
         cmd += ["--config", str(cfg)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        t0 = time.monotonic()  # wait until the load's control loop runs (its first Parquet part)
+        t0 = time.monotonic()
+        failed = None
         while not any(root.glob("*/signals.parquet/part-*.parquet")):
             if proc.poll() is not None or time.monotonic() - t0 > startup_s:
                 err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
-                return {"note": f"the load session did not start: {err[-300:] or proc.returncode}"}
+                failed = f"the load session did not start: {err[-300:] or proc.returncode}"
+                break
             time.sleep(0.2)
-        out = bare_loop(duration_s, *loop_args)
-        out["load"] = " ".join(cmd[2:])
-        return out
+        yield {"command": " ".join(cmd[2:]), "failed": failed}
     finally:
         if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)  # a safe stop; its files are thrown away with root
+            proc.send_signal(signal.SIGTERM)  # a safe stop
             try:
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def bare_loop_under_load(
+    duration_s: float, root: Path, work: dict[str, Any], loop_args: tuple[Any, ...], startup_s: float = 120.0
+) -> dict[str, Any]:
+    """The bare loop again, while a ``--fast`` session of the same workload runs in another process
+    (:func:`fast_load`). Not a target: it shows what this machine gives its idle-spinning loop while
+    the models load it, to set beside exoapp's own loop (docs/runtime.md, "Missed deadlines")."""
+    with fast_load(root, work, startup_s) as load:
+        if load["failed"] is not None:
+            return {"note": load["failed"]}
+        out = bare_loop(duration_s, *loop_args)
+        out["load"] = load["command"]
+        return out
 
 
 def measured_alone(fn: Callable[[], _T]) -> tuple[_T, dict[str, float | None]]:
@@ -511,7 +535,14 @@ def run_bench(
         from exoapp.config import AppConfig, without_overrun_stop
 
         lc = AppConfig().loop
-        loop_args = (lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, trace_cpu_wait)
+        loop_args = (
+            lc.rate_hz,
+            lc.spin_s,
+            lc.switch_interval_s,
+            lc.rt_priority,
+            trace_cpu_wait,
+            lc.cpu_latency_us,
+        )
         bare = bare_loop(duration_s, *loop_args)
         say(f"control loop ({mode}, realtime), {duration_s:.0f} s")
         # The whole duration is measured (config.NO_OVERRUN_STOP); its misses are counted all the same.
@@ -538,6 +569,7 @@ def run_bench(
                 "steal_s": summary.get("machine_steal_s"),
                 "steal_share": steal_share(summary.get("machine_steal_s"), summary["ticks"] / lc.rate_hz),
                 "miss_trace": summary.get("miss_trace"),
+                "cpu_latency_us": summary.get("cpu_latency_us"),
                 "ticks": summary["ticks"],
                 "tick_s_histogram": tick_histogram(session_dir),
                 # controller + safety + dynamics as the loop ran them, beside the models (the
@@ -718,6 +750,19 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f"  the targets compare exoapp with the bare loops' best: "
             f"p99 {us(best['late_p99_s']).strip()} us "
             f"({best['late_p99_from']}), {best['missed']} missed ({best['missed_from']})"
+        )
+    held = {name: d.get("cpu_latency_us") for name, d in rows}
+    if len(set(held.values())) == 1:
+        v = next(iter(held.values()))
+        lines.append(
+            "  every loop ran without a CPU wake-up latency request"
+            if v is None
+            else f"  every loop held the CPUs' wake-up latency at {v} us (loop.cpu_latency_us)"
+        )
+    else:
+        lines.append(
+            "  CPU wake-up latency held (us; none: no request in force): "
+            + ", ".join(f"{name} {'none' if v is None else v}" for name, v in held.items())
         )
     if lo.get("stopped_by") not in (None, "end of session"):
         lines.append(

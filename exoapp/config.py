@@ -61,6 +61,14 @@ class LoopConfig:
     switch_interval_s: float = param(
         2e-4, "s", "sys.setswitchinterval while the control thread runs (bounds GIL waits)", lo=1e-5, hi=5e-3
     )
+    cpu_latency_us: int = param(
+        0,
+        "us",
+        "wake-up latency the CPUs are held to during --realtime (Linux /dev/cpu_dma_latency; 0: idle "
+        "CPUs poll instead of halting; -1: make no request; refused without root, then logged)",
+        lo=-1,
+        hi=2_000_000_000,
+    )
     trace_cpu_wait: bool = param(
         False,
         "-",

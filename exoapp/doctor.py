@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from exoapp.runtime.clock import machine_steal_s, steal_share
+from exoapp.runtime.clock import hold_cpu_latency, machine_steal_s, steal_share
 from exoapp.versions import DEPENDENCIES
 
 OK, WARN, FAIL = "ok", "warn", "FAIL"
@@ -153,6 +153,21 @@ def _realtime() -> Check:
         return Check("real-time priority", WARN, f"SCHED_FIFO refused ({e})", fix)
 
 
+def _cpu_latency() -> Check:
+    from exoapp.config import AppConfig
+
+    want = AppConfig().loop.cpu_latency_us
+    if want < 0:
+        return Check("CPU wake-up latency", OK, "no request configured (loop.cpu_latency_us = -1)")
+    with hold_cpu_latency(want) as hold:
+        pass
+    if hold.held:
+        detail = f"{want} us can be held during realtime sessions (/dev/cpu_dma_latency)"
+        return Check("CPU wake-up latency", OK, detail)
+    fix = "run as root or give the user write access to /dev/cpu_dma_latency (docs/runtime.md)"
+    return Check("CPU wake-up latency", WARN, f"request refused ({hold.error}); idle CPUs may halt", fix)
+
+
 # The kernel's preemption models, as Linux names them, and whether each preempts kernel code: with
 # "none" or "voluntary" a SCHED_FIFO control thread that wakes on a CPU where another process is
 # inside a system call waits until that call yields (docs/runtime.md, "Missed deadlines").
@@ -224,7 +239,8 @@ def _hypervisor() -> Check:
         return Check("hypervisor", OK, "no CPU time taken by a hypervisor since boot")
     detail = (
         f"a virtual machine: the hypervisor took {share:.2%} of the CPU time since boot; "
-        "time it takes stalls the control loop, and no setting inside the machine wins it back"
+        "time it takes stalls the control loop; no priority inside the machine wins it back, "
+        "though CPUs that poll rather than halt (loop.cpu_latency_us = 0) lose less"
     )
     fix = "run sessions with patients on a dedicated machine; exoapp bench reports the steal per run"
     return Check("hypervisor", WARN, detail, fix)
@@ -260,7 +276,14 @@ def _timing(duration_s: float = 2.0) -> Check:
     from exoapp.config import AppConfig
 
     loop = AppConfig().loop
-    bare = bare_loop(duration_s, loop.rate_hz, loop.spin_s, loop.switch_interval_s, loop.rt_priority)
+    bare = bare_loop(
+        duration_s,
+        loop.rate_hz,
+        loop.spin_s,
+        loop.switch_interval_s,
+        loop.rt_priority,
+        cpu_latency_us=loop.cpu_latency_us,
+    )
     return timing_verdict(bare, loop.overrun_burst, duration_s, loop.rate_hz)
 
 
@@ -297,5 +320,6 @@ def _can() -> Check:
 
 
 def run(root: Path, sessions: Path) -> list[Check]:
-    machine = [_sessions(sessions), _realtime(), _preemption(), _hypervisor(), _timing(), _can()]
+    machine = [_sessions(sessions), _realtime(), _cpu_latency(), _preemption(), _hypervisor(), _timing()]
+    machine.append(_can())
     return [*_versions(), *_weights(root), _urdf(), _dataset(), *machine]

@@ -192,6 +192,26 @@ def test_bare_loop_traces_its_misses_when_asked() -> None:
     assert len(tr["first"]) == min(tr["misses"], MissTrace.KEEP)
 
 
+def test_bare_loop_holds_the_cpu_latency_request_it_is_given(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import struct
+
+    import exoapp.runtime.clock as clock_mod
+    from exoapp.bench import bare_loop
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(clock_mod, "CPU_LATENCY_DEVICE", dev)
+    held = bare_loop(0.05, cpu_latency_us=3)
+    assert held["cpu_latency_us"] == 3 and held["cpu_latency_error"] is None
+    assert dev.read_bytes() == struct.pack("=i", 3)
+    assert bare_loop(0.05)["cpu_latency_us"] is None  # -1: no request
+    dev.unlink()
+    refused = bare_loop(0.05, cpu_latency_us=0)
+    assert refused["cpu_latency_us"] is None and "cannot open" in refused["cpu_latency_error"]
+
+
 def test_steal_is_read_from_the_all_cpus_line_of_proc_stat() -> None:
     stat = (
         b"cpu  3802683 600317 351751 4312777 24633 0 5008 9032 0 0\n"

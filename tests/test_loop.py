@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import struct
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,6 +177,67 @@ def test_miss_trace_records_each_missed_tick_and_its_cpu_wait() -> None:
     assert [m["tick"] for m in tr["first"]] == [101, 102, 701]
     np.testing.assert_allclose([m["late_s"] for m in tr["first"]], [2.4e-3, 1.4e-3, 0.7e-3], atol=1e-9)
     assert all(0.0 <= m["cpu_wait_s"] < 1e-3 for m in tr["first"])
+
+
+def _fds_to(path: Path) -> int:
+    """How many of this process's open files are ``path``."""
+    fds = Path("/proc/self/fd")
+    return sum(1 for fd in fds.iterdir() if os.path.realpath(fd) == str(path.resolve()))
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc (Linux)")
+def test_the_cpu_latency_request_is_held_while_the_block_runs(tmp_path: Path) -> None:
+    from exoapp.runtime.clock import hold_cpu_latency
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    with hold_cpu_latency(7, dev) as hold:
+        assert hold.held and hold.max_us == 7 and hold.error is None
+        assert _fds_to(dev) == 1  # the request lasts while its file is open
+        assert dev.read_bytes() == struct.pack("=i", 7)  # one native 32-bit integer, as the kernel reads
+    assert _fds_to(dev) == 0  # withdrawn
+
+
+def test_a_refused_cpu_latency_request_says_why_and_runs_the_block(tmp_path: Path) -> None:
+    from exoapp.runtime.clock import hold_cpu_latency
+
+    ran = []
+    with hold_cpu_latency(0, tmp_path / "no" / "device") as hold:
+        ran.append(hold)
+    assert ran and not hold.held and hold.error is not None and "cannot open" in hold.error
+    with hold_cpu_latency(None) as hold:
+        assert not hold.held and hold.error is None  # nothing asked
+
+
+def test_a_realtime_run_holds_the_cpu_latency_and_logs_either_way(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import exoapp.runtime.clock as clock_mod
+
+    class RealtimeSimClock(SimClock):
+        realtime = True
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(clock_mod, "CPU_LATENCY_DEVICE", dev)
+    kinds = []
+    for device_there in (True, False):
+        if not device_there:
+            dev.unlink()
+        loop, be, _ring, ev = _loop({})
+        loop.clock = be.clock = RealtimeSimClock()
+        loop.cpu_latency_us = 0
+        stats = loop.run(0.6)
+        assert stats.ticks == 600  # a refused request does not stop the session
+        got = [e[2] for e in ev.drain() if e[2].startswith("loop.cpu_latency")]
+        kinds.append(got)
+        assert stats.cpu_latency_us == (0 if device_there else None)
+    assert kinds == [["loop.cpu_latency"], ["loop.cpu_latency_unavailable"]]
+    # A --fast run asks nothing (SimClock is not realtime), nor does -1.
+    loop, _be, _ring, ev = _loop({})
+    loop.cpu_latency_us = 0
+    assert loop.run(0.6).cpu_latency_us is None
+    assert not [e for e in ev.drain() if e[2].startswith("loop.cpu_latency")]
 
 
 def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:

@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import struct
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 
@@ -114,6 +118,51 @@ def steal_share(steal_s: float | None, seconds: float, n_cpus: int | None = None
     if steal_s is None or seconds <= 0 or not n or n <= 0:
         return None
     return steal_s / (seconds * n)
+
+
+# Linux's PM QoS interface for the CPUs' wake-up latency: a request holds while its file stays open.
+CPU_LATENCY_DEVICE = Path("/dev/cpu_dma_latency")
+
+
+@dataclass(frozen=True)
+class CpuLatencyHold:
+    """What :func:`hold_cpu_latency` got: ``held`` with the request in force, else ``error``
+    says why not (None for both when no request was asked for)."""
+
+    max_us: int | None
+    held: bool
+    error: str | None = None
+
+
+@contextlib.contextmanager
+def hold_cpu_latency(max_us: int | None, device: Path | None = None) -> Iterator[CpuLatencyHold]:
+    """While the block runs, ask the kernel to keep every CPU's wake-up latency under ``max_us``
+    (Linux PM QoS, ``/dev/cpu_dma_latency``, the request that ``cyclictest`` makes too). At 0 an
+    idle CPU polls instead of halting, so a timer wakes the control thread without a CPU having to
+    leave a sleep state first; on a virtual machine, a halted virtual CPU goes back to the host and
+    waits to be run again (docs/runtime.md, "CPU wake-up latency"). It costs power: idle CPUs
+    stay busy until the block ends.
+
+    ``max_us`` None asks nothing. Where the device is missing or not writable (it needs root or a
+    udev rule), the block runs without the request and the hold says why."""
+    if max_us is None:
+        yield CpuLatencyHold(None, False)
+        return
+    path = CPU_LATENCY_DEVICE if device is None else device
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as e:
+        yield CpuLatencyHold(max_us, False, f"cannot open {path}: {e.strerror or e}")
+        return
+    try:
+        try:
+            os.write(fd, struct.pack("=i", max_us))  # the kernel reads one native 32-bit integer
+        except OSError as e:
+            yield CpuLatencyHold(max_us, False, f"cannot write {path}: {e.strerror or e}")
+            return
+        yield CpuLatencyHold(max_us, True)
+    finally:
+        os.close(fd)  # closing the file withdraws the request
 
 
 class MissTrace:

@@ -18,6 +18,7 @@ keeps ticking until the safety layer reports done, and disables the drives.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import threading
 import time
@@ -28,7 +29,7 @@ from typing import Any
 from exoapp.backends.base import Backend, DriveMode
 from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Controller, Mode, Reference, Worker
-from exoapp.runtime.clock import Clock, MissTrace, machine_steal_s, thread_run_delay_s
+from exoapp.runtime.clock import Clock, MissTrace, hold_cpu_latency, machine_steal_s, thread_run_delay_s
 from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import SLICES, TickRecord
 
@@ -51,6 +52,7 @@ class LoopStats:
     run_delay_s: float | None = None  # runnable but off-CPU over the run (realtime; Linux only)
     steal_s: float | None = None  # CPU time the hypervisor took from the machine over the run
     miss_trace: dict[str, Any] | None = None  # per-miss CPU waits (loop.trace_cpu_wait)
+    cpu_latency_us: int | None = None  # the CPU wake-up latency request held (loop.cpu_latency_us)
     stopped_by: str = ""
     worker_errors: dict[str, str] = field(default_factory=dict)
 
@@ -108,6 +110,7 @@ class ControlLoop:
         self.rt_priority = 0  # SCHED_FIFO priority of the control thread in realtime (0: normal)
         self.overrun_burst = 20  # missed deadlines in a row that stop the robot (loop.overrun_burst)
         self.trace_cpu_wait = False  # loop.trace_cpu_wait: a MissTrace in realtime runs
+        self.cpu_latency_us = -1  # loop.cpu_latency_us, held in realtime runs (-1: no request)
         self._threads: list[threading.Thread] = []
         # The live anomaly detector (exoapp.detect.live.LiveDetector), set by run_session when
         # cfg.detector.enabled; its push() runs in the tick, its scoring in a worker (issue 7).
@@ -167,6 +170,19 @@ class ControlLoop:
                 hint="give the process CAP_SYS_NICE or an rtprio limit (docs/runtime.md)",
             )
 
+    def _hold_cpu_latency(self, stack: contextlib.ExitStack) -> None:
+        """The CPU wake-up latency request (``hold_cpu_latency``) for the rest of the run."""
+        hold = stack.enter_context(hold_cpu_latency(self.cpu_latency_us))
+        if hold.held:
+            self.stats.cpu_latency_us = hold.max_us
+            self.events("loop.cpu_latency", f"CPU wake-up latency held at {hold.max_us} us")
+        else:
+            self.events(
+                "loop.cpu_latency_unavailable",
+                f"CPU wake-up latency request refused ({hold.error}); idle CPUs may halt",
+                hint="run as root or let the user write /dev/cpu_dma_latency (docs/runtime.md)",
+            )
+
     # ---------------------------------------------------------------- the loop
     def run(self, duration_s: float, *, backpressure: bool = False) -> LoopStats:
         """Tick until the session's end (``duration_s`` ticks' worth) or a completed safe stop."""
@@ -192,6 +208,9 @@ class ControlLoop:
         k = 0
         half = 0.5 * dt
         burst = 0  # deadlines missed in a row
+        latency = contextlib.ExitStack()
+        if realtime and self.cpu_latency_us >= 0:
+            self._hold_cpu_latency(latency)
         try:
             while k < n_total:
                 deadline = t0 + k * dt
@@ -303,4 +322,5 @@ class ControlLoop:
                 finally:
                     for th in self._threads:
                         th.join(timeout=1.0)
+                    latency.close()
         return self.stats

@@ -226,6 +226,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             loop.rt_priority = cfg.loop.rt_priority
             loop.overrun_burst = cfg.loop.overrun_burst
             loop.trace_cpu_wait = cfg.loop.trace_cpu_wait
+            loop.cpu_latency_us = cfg.loop.cpu_latency_us
             if live_detector is not None:  # detector: push() in the tick, scoring as a worker
                 from exoapp.detect.live import trained_modes
 
@@ -316,6 +317,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 "control_run_delay_s": stats.run_delay_s,
                 "machine_steal_s": stats.steal_s,
                 "miss_trace": stats.miss_trace,
+                "cpu_latency_us": stats.cpu_latency_us,
                 "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
             }
             status = "complete" if not errors else "aborted"

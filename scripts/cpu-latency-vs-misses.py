@@ -1,0 +1,79 @@
+"""Does holding the CPUs' wake-up latency at 0 (``loop.cpu_latency_us``) change the missed deadlines?
+
+    python scripts/cpu-latency-vs-misses.py bare 20 4      # bare loops beside the bench's load
+    python scripts/cpu-latency-vs-misses.py session 30 4   # realtime sessions of the bench's workload
+
+Each of the reps runs one loop without the request (``cpu_latency_us`` -1) and then one with it
+(0), so that the host's noise, which changes from minute to minute on a virtual machine, falls on
+both alike. ``bare``: ``exoapp bench``'s bare loop (the control thread's scheduler and priority,
+no work) while a ``--fast`` session of the bench's workload loads the machine, as its "bare loop
+beside the models" does. ``session``: the bench's realtime session itself (active mirroring of a
+UE-ADL trial, the predictor and the detector live; set ``EXOAPP_UEADL``), overrun stop off.
+
+One JSON line per loop: its missed deadlines, lateness p99 and max, and the CPU time the hypervisor
+took from the machine meanwhile (docs/runtime.md, "CPU wake-up latency").
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from exoapp.bench import bare_loop, fast_load, session_run, workload
+from exoapp.config import AppConfig, without_overrun_stop
+
+
+def line(rep: int, us: int, missed: int, p99_s: float, max_s: float, steal_s: float | None) -> str:
+    return json.dumps(
+        {
+            "rep": rep,
+            "cpu_latency_us": us,
+            "missed": missed,
+            "late_p99_us": round(p99_s * 1e6, 1),
+            "late_max_us": round(max_s * 1e6),
+            "steal_s": None if steal_s is None else round(steal_s, 2),
+        }
+    )
+
+
+def bare(duration_s: float, reps: int, root: Path) -> None:
+    lc = AppConfig().loop
+    with fast_load(root / "load", workload("mirror")) as load:
+        if load["failed"]:
+            sys.exit(load["failed"])
+        for rep in range(reps):
+            for us in (-1, 0):
+                b = bare_loop(
+                    duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us
+                )
+                if us >= 0 and b["cpu_latency_us"] is None:
+                    sys.exit(f"the request was refused: {b['cpu_latency_error']}")
+                ls = b["late_s"]
+                print(line(rep, us, b["missed"], ls["p99"], ls["max"], b["steal_s"]), flush=True)
+
+
+def session(duration_s: float, reps: int, root: Path) -> None:
+    work = workload("mirror")
+    for rep in range(reps):
+        for us in (-1, 0):
+            over: dict[str, Any] = without_overrun_stop(work["overrides"])
+            over = {**over, "loop": {**over.get("loop", {}), "cpu_latency_us": us}}
+            s, _ = session_run(
+                "mirror", duration_s, True, root / f"{rep}-{us}", work={**work, "overrides": over}
+            )
+            if us >= 0 and s.get("cpu_latency_us") is None:
+                sys.exit("the request was refused (see the session's loop.cpu_latency_unavailable event)")
+            lp = s["loop"]
+            print(
+                line(rep, us, lp["missed"], lp["late_p99_s"], lp["late_max_s"], s.get("machine_steal_s")),
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    what, seconds, n = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+    with tempfile.TemporaryDirectory(prefix="exoapp-cpu-latency-") as d:
+        {"bare": bare, "session": session}[what](seconds, n, Path(d))
