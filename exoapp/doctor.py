@@ -251,11 +251,13 @@ def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, 
     missed = int(bare["missed"])
     run = int(bare["miss_episodes"]["misses_per_episode_max"])
     p99_us = bare["late_s"]["p99"] * 1e6
+    us = bare.get("cpu_latency_us")
+    held = "" if us is None else f", CPU wake-up latency held at {us} us"
     detail = (
         f"a bare loop at {rate_hz:.0f} Hz for {duration_s:.0f} s, the control thread's scheduler and "
-        f"priority: {missed} missed deadlines, lateness p99 {p99_us:.0f} us"
+        f"priority{held}: {missed} missed deadlines, lateness p99 {p99_us:.0f} us"
     )
-    share = steal_share(bare.get("steal_s"), duration_s)  # what no setting here wins back
+    share = steal_share(bare.get("steal_s"), duration_s)  # what no priority here wins back
     stolen = "" if share is None else f"; the hypervisor took {share:.1%} of the CPU time meanwhile"
     if missed == 0:
         return Check("loop timing", OK, detail + stolen)
