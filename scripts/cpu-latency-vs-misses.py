@@ -8,10 +8,11 @@ Each of the reps runs one loop without the request (``cpu_latency_us`` -1) and t
 both alike. ``bare``: ``exoapp bench``'s bare loop (the control thread's scheduler and priority,
 no work) while a ``--fast`` session of the bench's workload loads the machine, as its "bare loop
 beside the models" does. ``session``: the bench's realtime session itself (active mirroring of a
-UE-ADL trial, the predictor and the detector live; set ``EXOAPP_UEADL``), overrun stop off.
+UE-ADL trial, the predictor and the detector live; set ``EXOAPP_UEADL``), overrun stop off, each
+right after an idle bare loop of the same length with the same setting, as the bench compares them.
 
-One JSON line per loop: its missed deadlines, lateness p99 and max, and the CPU time the hypervisor
-took from the machine meanwhile (docs/runtime.md, "CPU wake-up latency").
+One JSON line per loop: which loop, its missed deadlines, lateness p99 and max, and the CPU time
+the hypervisor took from the machine meanwhile (docs/runtime.md, "CPU wake-up latency").
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ from exoapp.bench import bare_loop, fast_load, session_run, workload
 from exoapp.config import AppConfig, without_overrun_stop
 
 
-def line(rep: int, us: int, missed: int, p99_s: float, max_s: float, steal_s: float | None) -> str:
+def line(loop: str, rep: int, us: int, missed: int, p99_s: float, max_s: float, steal_s: float | None) -> str:
     return json.dumps(
         {
+            "loop": loop,
             "rep": rep,
             "cpu_latency_us": us,
             "missed": missed,
@@ -39,26 +41,29 @@ def line(rep: int, us: int, missed: int, p99_s: float, max_s: float, steal_s: fl
     )
 
 
-def bare(duration_s: float, reps: int, root: Path) -> None:
+def one_bare(loop: str, rep: int, duration_s: float, us: int) -> None:
     lc = AppConfig().loop
+    b = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us)
+    if us >= 0 and b["cpu_latency_us"] is None:
+        sys.exit(f"the request was refused: {b['cpu_latency_error']}")
+    ls = b["late_s"]
+    print(line(loop, rep, us, b["missed"], ls["p99"], ls["max"], b["steal_s"]), flush=True)
+
+
+def bare(duration_s: float, reps: int, root: Path) -> None:
     with fast_load(root / "load", workload("mirror")) as load:
         if load["failed"]:
             sys.exit(load["failed"])
         for rep in range(reps):
             for us in (-1, 0):
-                b = bare_loop(
-                    duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us
-                )
-                if us >= 0 and b["cpu_latency_us"] is None:
-                    sys.exit(f"the request was refused: {b['cpu_latency_error']}")
-                ls = b["late_s"]
-                print(line(rep, us, b["missed"], ls["p99"], ls["max"], b["steal_s"]), flush=True)
+                one_bare("bare beside the models", rep, duration_s, us)
 
 
 def session(duration_s: float, reps: int, root: Path) -> None:
     work = workload("mirror")
     for rep in range(reps):
         for us in (-1, 0):
+            one_bare("bare, idle", rep, duration_s, us)
             over: dict[str, Any] = without_overrun_stop(work["overrides"])
             over = {**over, "loop": {**over.get("loop", {}), "cpu_latency_us": us}}
             s, _ = session_run(
@@ -67,9 +72,9 @@ def session(duration_s: float, reps: int, root: Path) -> None:
             if us >= 0 and s.get("cpu_latency_us") is None:
                 sys.exit("the request was refused (see the session's loop.cpu_latency_unavailable event)")
             lp = s["loop"]
+            stolen = s.get("machine_steal_s")
             print(
-                line(rep, us, lp["missed"], lp["late_p99_s"], lp["late_max_s"], s.get("machine_steal_s")),
-                flush=True,
+                line("session", rep, us, lp["missed"], lp["late_p99_s"], lp["late_max_s"], stolen), flush=True
             )
 
 
