@@ -205,6 +205,9 @@ def test_a_refused_cpu_latency_request_says_why_and_runs_the_block(tmp_path: Pat
     with hold_cpu_latency(0, tmp_path / "no" / "device") as hold:
         ran.append(hold)
     assert ran and not hold.held and hold.error is not None and "cannot open" in hold.error
+    if Path("/dev/full").exists():  # opens, and refuses every write
+        with hold_cpu_latency(0, Path("/dev/full")) as hold:
+            assert not hold.held and hold.error is not None and "cannot write" in hold.error
     with hold_cpu_latency(None) as hold:
         assert not hold.held and hold.error is None  # nothing asked
 

@@ -149,20 +149,18 @@ def hold_cpu_latency(max_us: int | None, device: Path | None = None) -> Iterator
         yield CpuLatencyHold(None, False)
         return
     path = CPU_LATENCY_DEVICE if device is None else device
+    fd: int | None = None
+    error = None
     try:
         fd = os.open(path, os.O_WRONLY)
+        os.write(fd, struct.pack("=i", max_us))  # the kernel reads one native 32-bit integer
     except OSError as e:
-        yield CpuLatencyHold(max_us, False, f"cannot open {path}: {e.strerror or e}")
-        return
+        error = f"cannot {'open' if fd is None else 'write'} {path}: {e.strerror or e}"
     try:
-        try:
-            os.write(fd, struct.pack("=i", max_us))  # the kernel reads one native 32-bit integer
-        except OSError as e:
-            yield CpuLatencyHold(max_us, False, f"cannot write {path}: {e.strerror or e}")
-            return
-        yield CpuLatencyHold(max_us, True)
+        yield CpuLatencyHold(max_us, error is None, error)
     finally:
-        os.close(fd)  # closing the file withdraws the request
+        if fd is not None:
+            os.close(fd)  # closing the file withdraws the request
 
 
 class MissTrace:
