@@ -198,6 +198,24 @@ def test_the_cpu_latency_request_is_held_while_the_block_runs(tmp_path: Path) ->
     assert _fds_to(dev) == 0  # withdrawn
 
 
+_DEVICE = Path("/dev/cpu_dma_latency")
+
+
+@pytest.mark.skipif(not os.access(_DEVICE, os.W_OK), reason="needs write access to /dev/cpu_dma_latency")
+def test_the_kernel_takes_the_request_and_drops_it_with_the_file() -> None:
+    """Read back, the device gives the aggregate of all requests in force: the one held here
+    must show (unless another process holds a lower one), and go once the block ends."""
+    from exoapp.runtime.clock import hold_cpu_latency
+
+    def in_force() -> int:
+        return int(struct.unpack("=i", _DEVICE.read_bytes()[:4])[0])
+
+    before = in_force()
+    with hold_cpu_latency(3) as hold:
+        assert hold.held and in_force() == min(before, 3)
+    assert in_force() == before
+
+
 def test_a_refused_cpu_latency_request_says_why_and_runs_the_block(tmp_path: Path) -> None:
     from exoapp.runtime.clock import hold_cpu_latency
 
