@@ -254,11 +254,14 @@ def test_a_realtime_run_holds_the_cpu_latency_and_logs_either_way(
         kinds.append(got)
         assert stats.cpu_latency_us == (0 if device_there else None)
     assert kinds == [["loop.cpu_latency"], ["loop.cpu_latency_unavailable"]]
-    # A --fast run asks nothing (SimClock is not realtime), nor does -1.
-    loop, _be, _ring, ev = _loop({})
-    loop.cpu_latency_us = 0
-    assert loop.run(0.6).cpu_latency_us is None
-    assert not [e for e in ev.drain() if e[2].startswith("loop.cpu_latency")]
+    # A --fast run asks nothing (SimClock is not realtime), nor does a realtime run at -1.
+    for realtime, us in ((False, 0), (True, -1)):
+        loop, be, _ring, ev = _loop({})
+        if realtime:
+            loop.clock = be.clock = RealtimeSimClock()
+        loop.cpu_latency_us = us
+        assert loop.run(0.6).cpu_latency_us is None
+        assert not [e for e in ev.drain() if e[2].startswith("loop.cpu_latency")]
 
 
 def test_miss_trace_tells_a_cpu_wait_from_a_wake_that_blocked_again() -> None:
