@@ -124,7 +124,7 @@ def bare_loop(
             except (PermissionError, OSError):
                 pass
         trace = MissTrace() if trace_cpu_wait else None
-        with hold_cpu_latency(None if cpu_latency_us < 0 else cpu_latency_us) as hold:
+        with hold_cpu_latency(cpu_latency_us) as hold:
             got["cpu_latency"] = hold
             rd0, steal0 = thread_run_delay_s(), machine_steal_s()
             t0 = clock.now()

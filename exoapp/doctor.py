@@ -157,10 +157,10 @@ def _cpu_latency() -> Check:
     from exoapp.config import AppConfig
 
     want = AppConfig().loop.cpu_latency_us
-    if want < 0:
-        return Check("CPU wake-up latency", OK, "no request configured (loop.cpu_latency_us = -1)")
     with hold_cpu_latency(want) as hold:
         pass
+    if hold.max_us is None:
+        return Check("CPU wake-up latency", OK, "no request configured (loop.cpu_latency_us = -1)")
     if hold.held:
         detail = f"{want} us can be held during realtime sessions (/dev/cpu_dma_latency)"
         return Check("CPU wake-up latency", OK, detail)

@@ -143,9 +143,10 @@ def hold_cpu_latency(max_us: int | None, device: Path | None = None) -> Iterator
     waits to be run again (docs/runtime.md, "CPU wake-up latency"). It costs power: idle CPUs
     stay busy until the block ends.
 
-    ``max_us`` None asks nothing. Where the device is missing or not writable (it needs root or a
-    udev rule), the block runs without the request and the hold says why."""
-    if max_us is None:
+    ``max_us`` None or negative (``loop.cpu_latency_us = -1``) asks nothing. Where the device is
+    missing or not writable (it needs root or a udev rule), the block runs without the request and
+    the hold says why."""
+    if max_us is None or max_us < 0:
         yield CpuLatencyHold(None, False)
         return
     path = CPU_LATENCY_DEVICE if device is None else device

@@ -176,7 +176,7 @@ class ControlLoop:
         if hold.held:
             self.stats.cpu_latency_us = hold.max_us
             self.events("loop.cpu_latency", f"CPU wake-up latency held at {hold.max_us} us")
-        else:
+        elif hold.error is not None:
             self.events(
                 "loop.cpu_latency_unavailable",
                 f"CPU wake-up latency request refused ({hold.error}); idle CPUs may halt",
@@ -209,7 +209,7 @@ class ControlLoop:
         half = 0.5 * dt
         burst = 0  # deadlines missed in a row
         latency = contextlib.ExitStack()
-        if realtime and self.cpu_latency_us >= 0:
+        if realtime:
             self._hold_cpu_latency(latency)
         try:
             while k < n_total:
