@@ -2,7 +2,8 @@
 to fix it; nothing is changed. Checks: Python and the libraries, the shipped weights (loaded the
 way a session loads them), the generated URDF in both pinocchio and PyBullet, the UE-ADL dataset,
 the sessions folder, real-time scheduling, the kernel's preemption model and the hypervisor's
-share of the CPUs (what bounds the control loop's deadlines on a virtual machine), a bare 1 kHz
+share of the CPUs and whether the host takes back freed memory (what bounds the control loop's
+deadlines on a virtual machine), a bare 1 kHz
 loop measured for 2 s (whether the machine holds the deadlines now), and the CAN interfaces
 python-can offers."""
 
@@ -246,6 +247,46 @@ def _hypervisor() -> Check:
     return Check("hypervisor", WARN, detail, fix)
 
 
+# Free page reporting hands blocks of this order and above back to the host; 10 is the largest
+# block order (4 MiB), so a higher setting reports nothing.
+LARGEST_ORDER = 10
+
+
+def page_reporting(interrupts: str, order: str | None) -> Check:
+    """Whether the host reclaims the memory this machine frees (virtio-balloon free page
+    reporting), from ``/proc/interrupts`` and ``page_reporting_order``: each report stalled a bare
+    loop on this project's VM by 6-17 ms (scripts/page-reporting-vs-stalls.py)."""
+    name = "host memory reclaim"
+    counts = [
+        sum(int(x) for x in line.split()[1:] if x.isdigit())
+        for line in interrupts.splitlines()
+        if line.rstrip().endswith("reporting_vq")
+    ]
+    if not counts:
+        return Check(name, OK, "no free page reporting: the host does not take back freed memory")
+    n = sum(counts)
+    level = int(order) if order is not None and order.strip().isdigit() else None
+    if level is not None and level > LARGEST_ORDER:
+        return Check(name, OK, f"free page reporting present, off (page_reporting_order {level})")
+    blocks = f"blocks of order {level} and up" if level is not None else "freed blocks"
+    detail = (
+        f"the host takes back {blocks} this machine frees (virtio-balloon free page reporting, "
+        f"{n} reports since boot); each report can stall the control loop for milliseconds, "
+        "so programs that free memory during a session stall it"
+    )
+    fix = (
+        "run sessions with patients on a dedicated machine; on this one, close other programs, "
+        "or raise /sys/module/page_reporting/parameters/page_reporting_order (docs/runtime.md)"
+    )
+    return Check(name, WARN, detail, fix)
+
+
+def _page_reporting() -> Check:
+    return page_reporting(
+        _read("/proc/interrupts") or "", _read("/sys/module/page_reporting/parameters/page_reporting_order")
+    )
+
+
 def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, rate_hz: float) -> Check:
     """What a bare 1 kHz loop measured now says about a ``--realtime`` session on this machine."""
     missed = int(bare["missed"])
@@ -322,6 +363,6 @@ def _can() -> Check:
 
 
 def run(root: Path, sessions: Path) -> list[Check]:
-    machine = [_sessions(sessions), _realtime(), _cpu_latency(), _preemption(), _hypervisor(), _timing()]
-    machine.append(_can())
+    machine = [_sessions(sessions), _realtime(), _cpu_latency(), _preemption(), _hypervisor()]
+    machine += [_page_reporting(), _timing(), _can()]
     return [*_versions(), *_weights(root), _urdf(), _dataset(), *machine]

@@ -9,7 +9,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from exoapp.cli import app
-from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, preempt_model, run, timing_verdict
+from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, page_reporting, preempt_model, run, timing_verdict
 from exoapp.runtime.clock import steal_share
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,9 +58,31 @@ def test_the_hypervisors_share_is_steal_over_all_cpu_time() -> None:
 def test_doctor_reports_the_kernel_the_hypervisor_and_the_loop_timing(tmp_path: Path) -> None:
     checks = {c.name: c for c in run(ROOT, tmp_path / "s")}
     assert "missed deadlines" in checks["loop timing"].detail  # measured for 2 s, whatever it finds
-    for name in ("CPU wake-up latency", "kernel preemption", "hypervisor", "loop timing"):
+    machine = ("CPU wake-up latency", "kernel preemption", "hypervisor", "host memory reclaim", "loop timing")
+    for name in machine:
         assert checks[name].status in (OK, WARN) and checks[name].detail
         assert checks[name].status == OK or checks[name].fix  # a warning says what to do
+
+
+# /proc/interrupts of this project's VM (2 CPUs), cut to the balloon's lines and one other.
+INTERRUPTS = """           CPU0       CPU1
+ 31:          0      10965 PCI-MSIX-0000:00:01.0   3-edge      virtio0-stats
+ 32:       5481          7 PCI-MSIX-0000:00:01.0   4-edge      virtio0-reporting_vq
+ 36:          0    2924033 PCI-MSIX-0000:00:02.0   1-edge      virtio1-req.0
+LOC:   10539124   12189384   Local timer interrupts
+"""
+
+
+def test_the_memory_reclaim_check_counts_the_reports_and_reads_the_order() -> None:
+    on = page_reporting(INTERRUPTS, "9\n")
+    assert on.status == WARN and on.fix
+    assert "5488 reports since boot" in on.detail and "order 9 and up" in on.detail
+    assert page_reporting(INTERRUPTS, "10").status == WARN  # 4 MiB blocks are still reported
+    assert page_reporting(INTERRUPTS, None).status == WARN  # the order unreadable: still on
+    off = page_reporting(INTERRUPTS, "11\n")
+    assert off.status == OK and "off" in off.detail
+    no_queue = INTERRUPTS.replace("virtio0-reporting_vq", "virtio0-deflate")
+    assert page_reporting(no_queue, "9").status == OK
 
 
 def test_the_loop_timing_check_says_whether_a_realtime_session_would_stop() -> None:
