@@ -1,11 +1,10 @@
 """``exoapp doctor``: is this machine ready to run sessions? Each check says what is wrong and how
 to fix it; nothing is changed. Checks: Python and the libraries, the shipped weights (loaded the
 way a session loads them), the generated URDF in both pinocchio and PyBullet, the UE-ADL dataset,
-the sessions folder, real-time scheduling, the kernel's preemption model and the hypervisor's
-share of the CPUs and whether the host takes back freed memory (what bounds the control loop's
-deadlines on a virtual machine), a bare 1 kHz
-loop measured for 2 s (whether the machine holds the deadlines now), and the CAN interfaces
-python-can offers."""
+the sessions folder, real-time scheduling, the kernel's preemption model, the hypervisor's share
+of the CPUs and whether the host takes back freed memory (what bounds the control loop's deadlines
+on a virtual machine), a bare 1 kHz loop measured for 2 s (whether the machine holds the deadlines
+now), and the CAN interfaces python-can offers."""
 
 from __future__ import annotations
 
@@ -247,8 +246,9 @@ def _hypervisor() -> Check:
     return Check("hypervisor", WARN, detail, fix)
 
 
-# Free page reporting hands blocks of this order and above back to the host; 10 is the largest
-# block order (4 MiB), so a higher setting reports nothing.
+# Free page reporting hands free blocks of page_reporting_order and above back to the host; 10 is
+# the largest block order of x86-64 with 4 KiB pages (4 MiB blocks), so a higher setting reports
+# nothing.
 LARGEST_ORDER = 10
 
 
