@@ -57,7 +57,10 @@ def loop(duration_s: float, t0_out: list[float]) -> np.ndarray:
     late = np.zeros(round(duration_s * lc.rate_hz))
 
     def run() -> None:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lc.rt_priority))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lc.rt_priority))
+        except PermissionError:
+            print("SCHED_FIFO refused: the loop runs at normal priority", file=sys.stderr)
         with hold_cpu_latency(lc.cpu_latency_us):
             t0_out.append(t0 := clock.now())
             for k in range(len(late)):
