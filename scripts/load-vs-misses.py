@@ -34,24 +34,7 @@ from pathlib import Path
 
 from exoapp.bench import bare_loop, fast_load, workload
 from exoapp.config import AppConfig
-
-
-def descendants(root: int) -> list[int]:
-    """The process ids below ``root`` (the load session and its recorder)."""
-    children: dict[int, list[int]] = {}
-    for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                ppid = int((p / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(p.name))
-    out, todo = [], [root]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
+from exoapp.reliability import descendants
 
 
 def pin(pids: list[int], cpus: set[int]) -> None:
