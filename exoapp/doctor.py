@@ -252,19 +252,25 @@ def _hypervisor() -> Check:
 LARGEST_ORDER = 10
 
 
-def page_reporting(interrupts: str, order: str | None) -> Check:
-    """Whether the host reclaims the memory this machine frees (virtio-balloon free page
-    reporting), from ``/proc/interrupts`` and ``page_reporting_order``: each report stalled a bare
-    loop on this project's VM by 6-17 ms (scripts/page-reporting-vs-stalls.py)."""
-    name = "host memory reclaim"
+def reporting_interrupts(interrupts: str) -> int | None:
+    """The interrupts of a balloon's free page reporting queue, all CPUs, from the text of
+    ``/proc/interrupts`` (one per report the host has answered); None where there is no queue."""
     counts = [
         sum(int(x) for x in line.split()[1:] if x.isdigit())
         for line in interrupts.splitlines()
         if line.rstrip().endswith("reporting_vq")
     ]
-    if not counts:
+    return sum(counts) if counts else None
+
+
+def page_reporting(interrupts: str, order: str | None) -> Check:
+    """Whether the host reclaims the memory this machine frees (virtio-balloon free page
+    reporting), from ``/proc/interrupts`` and ``page_reporting_order``: each report stalled a bare
+    loop on this project's VM by 6-17 ms (scripts/page-reporting-vs-stalls.py)."""
+    name = "host memory reclaim"
+    n = reporting_interrupts(interrupts)
+    if n is None:
         return Check(name, OK, "no free page reporting: the host does not take back freed memory")
-    n = sum(counts)
     level = int(order) if order is not None and order.strip().isdigit() else None
     if level is not None and level > LARGEST_ORDER:
         return Check(name, OK, f"free page reporting present, off (page_reporting_order {level})")

@@ -2,6 +2,7 @@
 
     python scripts/page-reporting-vs-stalls.py 20            # as the machine is
     python scripts/page-reporting-vs-stalls.py 20 --order 11  # reporting off for the run (root)
+    python scripts/page-reporting-vs-stalls.py 30 --sessions 3  # realtime sessions, as booted and off
 
 A bare loop on the control thread's scheduler, priority and CPU wake-up latency request (no work)
 runs for the given seconds while a child process allocates and frees 500 MB every 3 s, as a
@@ -9,6 +10,11 @@ session's processes do when they start and end. A sampler process notes each int
 balloon's reporting queue (``virtio*-reporting_vq`` in ``/proc/interrupts``): the host's answer
 to one report of freed 2 MB blocks. The script prints the loop's stalls longer than 5 ms and the
 reports, both in seconds from the loop's start, and the missed deadlines.
+
+``--sessions R`` runs, instead, R reps of the bench's realtime session (active mirroring of a
+UE-ADL trial with the predictor and the detector live; set ``EXOAPP_UEADL``; overrun stop off),
+once with the order as booted and once at 11, one JSON line each: missed deadlines, the
+hypervisor's steal and the reports during it (start and end included).
 
 ``--order N`` writes N to ``/sys/module/page_reporting/parameters/page_reporting_order`` for the
 run and restores it after (blocks of order N and above are reported; 11 is above the largest, so
@@ -29,19 +35,20 @@ from pathlib import Path
 import numpy as np
 
 from exoapp.config import AppConfig
+from exoapp.doctor import reporting_interrupts
 from exoapp.runtime.clock import WallClock, hold_cpu_latency
 
 ORDER = Path("/sys/module/page_reporting/parameters/page_reporting_order")
 
 SAMPLER = r"""
 import sys, time
+from exoapp.doctor import reporting_interrupts
 end = time.perf_counter() + float(sys.argv[1])
 last = None
-with open("/proc/interrupts", "rb") as f:
+with open("/proc/interrupts") as f:
     while time.perf_counter() < end:
         f.seek(0)
-        c = sum(sum(int(x) for x in l.split()[1:-3] if x.isdigit())
-                for l in f.read().split(b"\n") if b"reporting_vq" in l)
+        c = reporting_interrupts(f.read())
         if c != last:
             print(time.perf_counter(), c, flush=True)
             last = c
@@ -77,14 +84,51 @@ def loop(duration_s: float, t0_out: list[float]) -> np.ndarray:
     return late
 
 
+def reports() -> int:
+    """Reports the host has answered since boot (``exoapp doctor``'s count)."""
+    return reporting_interrupts(Path("/proc/interrupts").read_text()) or 0
+
+
+def sessions(duration_s: float, reps: int, booted: str) -> None:
+    import tempfile
+
+    from exoapp.bench import session_run, workload
+    from exoapp.config import without_overrun_stop
+
+    work = workload("mirror")
+    work = {**work, "overrides": without_overrun_stop(work["overrides"])}
+    with tempfile.TemporaryDirectory(prefix="exoapp-reporting-") as d:
+        for rep in range(reps):
+            for order in (booted, "11"):
+                ORDER.write_text(order)
+                try:
+                    r0 = reports()
+                    s, _ = session_run("mirror", duration_s, True, Path(d) / f"{rep}-{order}", work=work)
+                    n = reports() - r0
+                finally:
+                    ORDER.write_text(booted)
+                stolen = s.get("machine_steal_s")
+                line = {"rep": rep, "page_reporting_order": order, "missed": s["loop"]["missed"]}
+                line |= {"steal_s": None if stolen is None else round(stolen, 2), "reports": n}
+                print(json.dumps(line), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("seconds", type=float)
     ap.add_argument("--order", type=int, help="page_reporting_order for the run (root)")
+    ap.add_argument(
+        "--sessions", type=int, metavar="R", help="R reps of realtime sessions, as booted and at 11"
+    )
     a = ap.parse_args()
-    if not any(b"reporting_vq" in line for line in Path("/proc/interrupts").read_bytes().split(b"\n")):
+    if reporting_interrupts(Path("/proc/interrupts").read_text()) is None:
         sys.exit("no free page reporting queue in /proc/interrupts: no host reclaims memory that way")
     old = ORDER.read_text().strip() if ORDER.exists() else None
+    if a.sessions is not None:
+        if old is None:
+            sys.exit(f"{ORDER} is missing")
+        sessions(a.seconds, a.sessions, old)
+        return
     if a.order is not None:
         if old is None:
             sys.exit(f"{ORDER} is missing")
