@@ -19,6 +19,7 @@ import torch
 
 from exoapp.backends.base import Sensors
 from exoapp.detect.diffusion import (
+    GRAD_SAMPLES,
     NU,
     T_P,
     AnomalyDetector,
@@ -186,6 +187,27 @@ def test_grad_tau_e_matches_finite_differences() -> None:
         wm[-10:, TAU_E.start + j] -= h
         fd[j] = (det.score(wp) - det.score(wm)) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=0.05, atol=1e-4 * np.abs(fd).max())
+
+
+def test_single_window_path_matches_the_eager_module() -> None:
+    """score and score_and_grad of one window (ε_Ψ traced, frozen without the gradient) against the
+    eager module through the same Algorithm 2, the gradient by autograd with the weights' own."""
+    det = _random_detector(ddim_steps=3)
+    w = np.random.default_rng(3).normal(size=(L_S, N_C))
+    s, g = det.score_and_grad(w)
+    x = det._norm(torch.from_numpy(w))[None]
+    with torch.inference_mode():
+        s_eager = (float(det.model.raw_scores(x, det.ddim_steps)[0]) - det.offset) * det.gain
+    assert det.score(w) == pytest.approx(s_eager, rel=1e-5) and s == pytest.approx(s_eager, rel=1e-5)
+    delta = torch.zeros(5, dtype=torch.float64, requires_grad=True)
+    shifted = torch.from_numpy(w).clone()
+    shifted[-GRAD_SAMPLES:, TAU_E] = shifted[-GRAD_SAMPLES:, TAU_E] + delta
+    with torch.enable_grad():
+        s_e = (det.model.raw_scores(det._norm(shifted)[None], det.ddim_steps)[0] - det.offset) * det.gain
+        (g_eager,) = torch.autograd.grad(s_e, delta)
+    np.testing.assert_allclose(g, g_eager.numpy(), rtol=1e-4, atol=1e-6 * np.abs(g).max())
+    # the scorer's network gets no gradient of its own weights
+    assert not any(p.requires_grad for p in det.model.parameters())
 
 
 def test_vae_has_the_same_interface() -> None:

@@ -300,13 +300,18 @@ class AnomalyDetector(_ScorerBase):
         self.ddim_steps = ddim_steps
         self.fixed_noise = fixed_noise
         self._gen = torch.Generator().manual_seed(seed)
-        # One window at a time (the live path): ε_Ψ traced and frozen, which halves the per-call
-        # overhead of the small convolutions; batches and the gradient use the eager module.
+        # A scorer's network is not trained further: its parameters stop requiring a gradient, so
+        # that the gradient of score_and_grad is computed for the window alone (the backward pass
+        # of every convolution skips its weights).
+        model.requires_grad_(False)
+        # One window at a time (the live path): ε_Ψ traced (and, without a gradient, frozen), which
+        # cuts the per-call overhead of the small convolutions; batches use the eager module.
         # (GroupNorm's shape check is a constant for the fixed window shape the trace is made for.)
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             k = model.n_noise
             ex = (torch.zeros(k, L_S, N_C), torch.full((k,), NU, dtype=torch.long))
+            self._eps1_grad = torch.jit.trace(model.eps.eval(), ex, check_trace=False)
             self._eps1 = torch.jit.freeze(torch.jit.trace(model.eps.eval(), ex, check_trace=False))
 
     @classmethod
@@ -339,5 +344,7 @@ class AnomalyDetector(_ScorerBase):
 
     def _raw(self, x: torch.Tensor) -> torch.Tensor:
         noise = None if self.fixed_noise else torch.randn(self.model.noise.shape, generator=self._gen)
-        fast = self._eps1 if x.shape[0] == 1 and not torch.is_grad_enabled() else None  # traced at B = K
+        if x.shape[0] != 1:
+            return self.model.raw_scores(x, self.ddim_steps, noise)
+        fast = self._eps1_grad if torch.is_grad_enabled() else self._eps1  # one window: traced at B = K
         return self.model.raw_scores(x, self.ddim_steps, noise, fast)
