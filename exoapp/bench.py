@@ -581,6 +581,7 @@ def run_bench(
                 "worker_errors": summary.get("worker_errors"),
                 "stopped_by": summary.get("stopped_by"),
                 "overrun_burst": read_toml(session_dir / "config.toml")["loop"]["overrun_burst"],
+                "cpu_share": summary.get("cpu_share"),  # of one CPU per part of the session
             },
             "bare": bare,  # before exoapp's loop
             "bare_after": bare_after,
@@ -769,6 +770,10 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f"  the realtime session stopped safely on its own ({lo['stopped_by']}) after "
             f"{lo['ticks']} ticks: the figures above cover those, and the last of them stopping"
         )
+    if lo.get("cpu_share"):
+        from exoapp.runtime.cpu import describe
+
+        lines.append(f"  exoapp's session used {describe(lo['cpu_share'])}")
     if loaded.get("note"):
         lines.append(f"  bare loop beside the models: {loaded['note']}")
     beyond = r["loop"].get("missed_beyond_bare_under_load")

@@ -131,6 +131,10 @@ def run(
     s = read_summary(path)
     typer.echo(f"session: {path}")
     typer.echo("  " + summary_line(s))
+    if s.get("cpu_share"):
+        from exoapp.runtime.cpu import describe
+
+        typer.echo("  " + describe(s["cpu_share"]))
     if s.get("safety_events"):
         typer.echo(f"  safety events: {len(s['safety_events'])} (see events.jsonl)")
     if (s.get("events_by_kind") or {}).get("detector.untrained_mode"):

@@ -43,6 +43,7 @@ import numpy as np
 from exoapp.backends.base import Sensors
 from exoapp.backends.faults import Fault
 from exoapp.modes.base import Mode, ModeContext, Reference
+from exoapp.runtime.cpu import descendants
 
 STOPPING, STOPPED, ESTOPPED = 2, 3, 4
 MAX_EXCURSION_DEG = 3.0  # no joint may pass its range by more than the safety tolerance
@@ -262,24 +263,6 @@ def _wait_rows(root: Path, rows: int, timeout: float = 60.0) -> Path:
             pass
         time.sleep(0.1)
     raise RuntimeError("the session never got going")
-
-
-def descendants(pid: int) -> list[int]:
-    """Every live process below ``pid`` (children, their children ...), from /proc."""
-    parents: dict[int, list[int]] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:  # it exited while we looked
-            continue
-        ppid = int(text.rsplit(")", 1)[1].split()[1])  # after "(comm)": state, ppid
-        parents.setdefault(ppid, []).append(int(stat.parent.name))
-    out, todo = [], [pid]
-    while todo:
-        for c in parents.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
 
 
 def _alive(pid: int) -> bool:

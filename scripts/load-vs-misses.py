@@ -34,7 +34,7 @@ from pathlib import Path
 
 from exoapp.bench import bare_loop, fast_load, workload
 from exoapp.config import AppConfig
-from exoapp.reliability import descendants
+from exoapp.runtime.cpu import descendants
 
 
 def pin(pids: list[int], cpus: set[int]) -> None:

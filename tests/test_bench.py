@@ -111,6 +111,8 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
     assert ex["overrun_burst"] == NO_OVERRUN_STOP["loop"]["overrun_burst"] == 1000  # its config.toml
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
+    # where the session's CPU went: the planner and the detector in their processes, by name
+    assert {"control", "mirror-plan", "detector", "recorder"} <= set(ex["cpu_share"]), ex["cpu_share"]
     # controller + safety + dynamics as the loop ran them: inside the tick, and the in-loop target
     cu = ex["ctrl_us"]
     assert all(_number(cu[k]) for k in ("p50", "p99", "p99_9", "max")) and 0 < cu["p50"] <= cu["p99"]
@@ -146,6 +148,7 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     # the readable table of the same result (what `exoapp bench` prints without --json)
     text = table(r, None)
     assert "--fast real-time factor (hold, no models, 3 s)" in text
+    assert "exoapp's session used CPU (of one core): " in text and "mirror-plan" in text
     assert "bare loop before it" in text and "bare loop after it" in text
     assert "the targets compare exoapp with the bare loops' best" in text
     for d in (ex, before, after, loaded):  # the hypervisor's share of the CPU time over each loop

@@ -127,6 +127,12 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
     assert m["tracking_rmse_deg"][1] < 3.0
     sig = readers.signals_numpy(path, ["t", "qd_d_2"])
     assert np.abs(sig["qd_d_2"][(sig["t"] > 1.0) & (sig["t"] < 2.5)]).max() > 0.05  # it moved
+    # The summary says where the CPU went, the planner process under its own name (a QP every
+    # 10 ms is more than 1 % of a core); no part used more than a whole CPU.
+    share = s["cpu_share"]
+    assert {"control", "mirror-plan", "recorder"} <= set(share), share
+    assert share["mirror-plan"] > 0.01 and share["control"] > 0.01, share
+    assert all(0.0 <= v <= 1.05 for v in share.values()), share
 
 
 @pytest.mark.usefixtures("ueadl")
@@ -209,3 +215,5 @@ def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:
     assert np.all(np.isfinite(sig["anomaly_score"])) and np.abs(sig["anomaly_score"][late]).max() > 0.0
     events = [e["kind"] for e in readers.read_events(path)]
     assert "detector-watch.failed" not in events and "detector.failed" not in events
+    # 20 scores a second with their gradient: several % of a core, in the process named for it
+    assert s["cpu_share"].get("detector", 0.0) > 0.03, s["cpu_share"]

@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from exoapp.errors import SessionError
+from exoapp.runtime.cpu import name_this_thread
 
 _HEADER = 2  # int64 slots before the rows: head (rows pushed), tail (rows drained)
 # Seconds an orphaned recorder has to write what the ring holds and close the files before the
@@ -344,6 +345,7 @@ class RecorderProcess:
 
 def main(fd: int) -> None:
     """Entry point of the recorder process (``python -m exoapp.runtime.recorder_proc FD``)."""
+    name_this_thread("exo-recorder")  # what ps, top and the session's CPU shares call it
     conn = Connection(fd)
     try:
         kind, args = conn.recv()

@@ -35,6 +35,9 @@ from exoapp.modes.registry import load_mode
 from exoapp.robot.dynamics import Dynamics
 from exoapp.robot.urdf import generate_urdf
 from exoapp.runtime.clock import SimClock, WallClock
+from exoapp.runtime.cpu import name_this_thread
+from exoapp.runtime.cpu import shares as cpu_shares
+from exoapp.runtime.cpu import snapshot as cpu_snapshot
 from exoapp.runtime.loop import ControlLoop, EventQueue
 from exoapp.runtime.recorder_proc import RecorderProcess
 from exoapp.runtime.signals import N_COLUMNS
@@ -265,13 +268,18 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             )
             mode.enter(ctx)
 
+            control_cpu: dict[str, float] = {}
+
             def control() -> None:
+                name_this_thread("exo-control")  # ps, top and the CPU shares below tell it apart
                 try:
                     loop.run(duration_s, backpressure=not opts.realtime)
                 except BaseException as e:  # surfaced in the main thread once the files are complete
                     errors.append(e)
                     safety.estop(f"control task crashed: {type(e).__name__}: {e}")
                     loop.stop_event.set()
+                finally:
+                    control_cpu["control"] = time.thread_time()  # this thread's, all of it
 
             def operator_stop(why: str) -> None:
                 events("operator.stop", why)
@@ -280,6 +288,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             thread = threading.Thread(target=control, name="exoapp-control", daemon=True)
             signals.enter_context(_stop_on_signals(operator_stop, safety.estop))
             with _realtime_interpreter(cfg.loop.switch_interval_s, opts.realtime):
+                cpu0 = cpu_snapshot()  # before the first tick: reading /proc holds the GIL
                 wall0 = time.perf_counter()
                 thread.start()
                 recorder_lost = False
@@ -297,9 +306,10 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                         recorder.send_events(events.drain())
                     if progress is not None:
                         progress(loop.t, duration_s)
+                wall_s = time.perf_counter() - wall0
+                cpu_share = cpu_shares(cpu0, cpu_snapshot(), wall_s, control_cpu)  # workers still run
                 if not recorder_lost:
                     recorder.send_events(events.drain())
-                wall_s = time.perf_counter() - wall0
             mode_summary: dict[str, Any] = {}
             try:
                 mode_summary = mode.exit()
@@ -319,6 +329,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 "miss_trace": stats.miss_trace,
                 "cpu_latency_us": stats.cpu_latency_us,
                 "realtime_factor": stats.ticks * dt / wall_s if wall_s > 0 else None,
+                "cpu_share": cpu_share,  # of one CPU, per part, over the control task's run
             }
             status = "complete" if not errors else "aborted"
         except BaseException as e:

@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from exoapp.errors import ExoappError
+from exoapp.runtime.cpu import name_this_thread
 
 Spec = dict[str, tuple[int, ...]]
 
@@ -131,7 +132,7 @@ class ProcessWorker:
         self._sock = mine
         self._conn = Connection(os.dup(mine.fileno()))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "exoapp.runtime.worker_proc", str(theirs.fileno())],
+            [sys.executable, "-m", "exoapp.runtime.worker_proc", str(theirs.fileno()), name],
             pass_fds=(theirs.fileno(),),
             stdin=subprocess.DEVNULL,
         )
@@ -256,7 +257,8 @@ def _serve(conn: Connection, args: tuple[Any, ...]) -> None:
         outbox.close()
 
 
-def main(fd: int) -> None:
+def main(fd: int, name: str = "worker") -> None:
+    name_this_thread(f"exo-{name}")  # what ps, top and the session's CPU shares call it
     conn = Connection(fd)
     kind, args = conn.recv()
     if kind != "start":  # pragma: no cover
@@ -271,7 +273,7 @@ def main(fd: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]))
+    main(int(sys.argv[1]), *sys.argv[2:3])
 
 
 class Echo:
