@@ -285,7 +285,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 events("operator.stop", why)
                 loop.stop_event.set()
 
-            thread = threading.Thread(target=control, name="exoapp-control", daemon=True)
+            thread = threading.Thread(target=control, name="exo-control", daemon=True)
             signals.enter_context(_stop_on_signals(operator_stop, safety.estop))
             with _realtime_interpreter(cfg.loop.switch_interval_s, opts.realtime):
                 cpu0 = cpu_snapshot()  # before the first tick: reading /proc holds the GIL
