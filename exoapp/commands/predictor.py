@@ -82,7 +82,9 @@ def train_predictor(
     lr: LrOpt = 2e-3,
     rate_hz: RateOpt = 100.0,
     threads: ThreadsOpt = 1,
-    d_model: Annotated[int, typer.Option(min=8, help="transformer width")] = 64,
+    d_model: Annotated[
+        int, typer.Option(min=8, help="transformer width (32: the shipped network, docs/predictor.md)")
+    ] = 32,
     layers: Annotated[int, typer.Option(min=1, help="transformer layers")] = 2,
     gru_hidden: Annotated[int, typer.Option(min=4, help="context encoder (GRU) width")] = 64,
     ddim_steps: Annotated[
