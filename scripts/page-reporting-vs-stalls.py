@@ -121,7 +121,7 @@ def main() -> None:
         "--sessions", type=int, metavar="R", help="R reps of realtime sessions, as booted and at 11"
     )
     a = ap.parse_args()
-    if reporting_interrupts(Path("/proc/interrupts").read_text()) is None:
+    if reporting_interrupts(Path("/proc/interrupts").read_text()) is None:  # None: no queue at all
         sys.exit("no free page reporting queue in /proc/interrupts: no host reclaims memory that way")
     old = ORDER.read_text().strip() if ORDER.exists() else None
     if a.sessions is not None:
@@ -143,7 +143,7 @@ def main() -> None:
     finally:
         if a.order is not None and old is not None:
             ORDER.write_text(old)
-    reports = [round(float(t) - t0[0], 3) for t, _ in (ln.split() for ln in out.splitlines()[1:])]
+    report_s = [round(float(t) - t0[0], 3) for t, _ in (ln.split() for ln in out.splitlines()[1:])]
     big = np.flatnonzero(late > 5e-3)
     starts = big[np.r_[True, np.diff(big) > 3]] if big.size else big
     stalls = [[round(s / 1000, 3), round(float(late[s : s + 50].max()) * 1e3, 1)] for s in starts]
@@ -153,7 +153,7 @@ def main() -> None:
                 "page_reporting_order": a.order if a.order is not None else old,
                 "missed": int(np.sum(late > 5e-4)),
                 "stalls_over_5ms_s_ms": stalls,
-                "reports_s": reports,
+                "reports_s": report_s,
             }
         )
     )
