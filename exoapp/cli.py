@@ -20,13 +20,21 @@ app = typer.Typer(
 
 
 def _report_incomplete(root: Path) -> None:
-    """After a crash, say what the last runs left behind (their files are kept as they are)."""
+    """After a crash, say what the last runs left behind (their files are kept as they are), and
+    whether another session is running now."""
     from exoapp.sessions.readers import list_sessions
 
     if not root.is_dir():
         return
     for info in list_sessions(root):
-        if info.status != "complete":
+        if info.status == "running":
+            typer.secho(
+                f"note: session {info.name} is running ({info.problem}): sessions at once share"
+                " this machine's CPUs, and a realtime one may miss deadlines",
+                fg=typer.colors.YELLOW,
+                err=True,
+            )
+        elif info.status != "complete":
             what = f"{info.ticks} ticks" if info.ticks else "no ticks"
             typer.secho(
                 f"note: session {info.name} is {info.status} ({what}; {info.problem or 'no summary'});"

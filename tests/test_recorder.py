@@ -283,11 +283,25 @@ def test_truncated_rrd_reads_up_to_last_whole_message(
     np.testing.assert_array_equal(q, rows[: len(q), COLUMNS.index("q_1")])
 
 
+def _dead_pid() -> int:
+    """The id of a process that has just exited."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait(timeout=30)
+    return child.pid
+
+
+def _set_writer(session: Path, **changes: object) -> None:
+    meta = json.loads((session / "meta.json").read_text())
+    meta["writer"].update(changes)
+    (session / "meta.json").write_text(json.dumps(meta))
+
+
 def test_damaged_sessions_are_listed_incomplete(tmp_path: Path) -> None:
     rng = np.random.default_rng(2)
     killed = new_session(tmp_path, now=NOW)
     killed.write_batch(synthetic_rows(0, 400, rng))
     killed.write_batch(synthetic_rows(400, 400, rng))
+    _set_writer(killed.path, pid=_dead_pid())  # as if its writer had been killed
     (killed.path / "signals.parquet" / ".part-000002.parquet.x.tmp").write_bytes(b"torn")
     corrupt = new_session(tmp_path, rerun=False, now=NOW + dt.timedelta(seconds=1))
     corrupt.close()
@@ -314,6 +328,30 @@ def test_damaged_sessions_are_listed_incomplete(tmp_path: Path) -> None:
     with pytest.raises(SessionError, match="no such session"):
         readers.read_signals(tmp_path / "missing")
     killed.close()
+
+
+def test_an_open_session_is_running_until_its_writer_is_gone(tmp_path: Path) -> None:
+    """Another terminal's session in progress is not a crashed one: the folder names its writer."""
+    s = new_session(tmp_path)
+    s.write_batch(synthetic_rows(0, 300, np.random.default_rng(3)))
+    writer = readers.read_meta(s.path)["writer"]
+    assert writer["pid"] == os.getpid()
+    info = readers.session_info(s.path)
+    assert (info.status, info.ticks) == ("running", 300)
+    assert f"process {os.getpid()}" in info.line()
+    with pytest.raises(SessionError, match="running") as e:
+        readers.read_summary(s.path)
+    assert "wait for it to end" in (e.value.hint or "")
+    # Not running: the process is gone, its id went to a new process, or it is another machine's.
+    for changes in ({"pid": _dead_pid()}, {"started": (writer["started"] or 0) + 1}, {"host": "elsewhere"}):
+        _set_writer(s.path, **{**writer, **changes})
+        info = readers.session_info(s.path)
+        assert info.status == "incomplete" and "did not close" in info.problem, changes
+        with pytest.raises(SessionError, match="did not close"):
+            readers.read_summary(s.path)
+    _set_writer(s.path, **writer)
+    s.close()
+    assert readers.session_info(s.path).status == "complete"
 
 
 def test_exit_on_error_records_abort_and_keeps_first_error(tmp_path: Path) -> None:

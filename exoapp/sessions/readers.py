@@ -16,7 +16,8 @@ What a killed run (SIGKILL, power cut) leaves, and how it reads here:
   framing (a 12-byte file header, then messages of a 16-byte ``kind, length`` header and a payload),
   keep the longest prefix of whole messages and read that copy: everything up to the last complete
   message, i.e. the last flush.
-* ``summary.json``: missing. :func:`read_summary` raises; :func:`list_sessions` says "incomplete".
+* ``summary.json``: missing. :func:`read_summary` raises; :func:`list_sessions` says "incomplete"
+  (or "running" while the writer that ``meta.json`` names still runs: a session in progress).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from exoapp.sessions.recorder import (
     SIGNALS_SCHEMA,
     SUMMARY_FILE,
 )
+from exoapp.sessions.writer import running as writer_running
 
 _RRD_MAGIC = b"RRF2"
 _RRD_FILE_HEADER = 12  # magic, version, options
@@ -138,13 +140,31 @@ def _read_json(path: Path, what: str, hint: str) -> dict[str, Any]:
 
 
 def read_summary(session_dir: Path) -> dict[str, Any]:
-    """``summary.json``; raises for a session that did not close (killed or crashed)."""
+    """``summary.json``; raises for a session that did not close (killed or crashed) or has not
+    closed yet (its writer still runs)."""
+    path = _session_dir(session_dir)
+    if not (path / SUMMARY_FILE).exists():
+        writer = _writer(path)
+        if writer_running(writer):
+            raise SessionError(
+                f"{path / SUMMARY_FILE}: not written yet (the session is running, process {writer['pid']})",
+                hint="wait for it to end; signals.parquet, events.jsonl and recording.rrd are "
+                "readable up to the last flush meanwhile",
+            )
     return _read_json(
-        _session_dir(session_dir) / SUMMARY_FILE,
+        path / SUMMARY_FILE,
         "the session did not close",
         hint="it was killed or crashed; signals.parquet, events.jsonl and "
         "recording.rrd are readable up to the last flush",
     )
+
+
+def _writer(path: Path) -> Any:
+    """``meta.json``'s writer (:mod:`exoapp.sessions.writer`), or None where it cannot be read."""
+    try:
+        return json.loads((path / META_FILE).read_text(encoding="utf-8")).get("writer")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None
 
 
 def read_meta(session_dir: Path) -> dict[str, Any]:
@@ -318,8 +338,10 @@ class SessionInfo:
     """Key figures of one session folder, for ``exoapp sessions``.
 
     ``status`` is the summary's (``complete``, ``aborted``, or ``incomplete`` when the recorder
-    closed the session after its control process died), ``incomplete`` when there is no readable
-    summary (then the figures are what could be found), or ``damaged`` when a part file was torn or
+    closed the session after its control process died), ``running`` when there is no summary yet
+    and the process that writes the session still runs (``meta.json``'s writer,
+    :mod:`exoapp.sessions.writer`), ``incomplete`` when there is no readable summary otherwise
+    (then the figures are what could be found), or ``damaged`` when a part file was torn or
     removed after the session closed. ``problem`` says what is wrong.
     """
 
@@ -351,7 +373,7 @@ class SessionInfo:
         dur = fmt(self.duration_s, ".1f")
         ticks = "?" if self.ticks is None else str(self.ticks)
         text = f"{self.name:<40} {self.status:<10} {self.mode:<14} {dur:>8} s {ticks:>8} ticks"
-        if self.status in ("incomplete", "damaged"):
+        if self.status in ("incomplete", "damaged", "running"):
             return f"{text}  ({self.problem})"
         rmse = ", ".join(fmt(x, ".2f") for x in self.tracking_rmse_deg or ())
         return f"{text}  late p99 {fmt(self.late_p99_s, '.0f', 1e6)} us  RMSE [{rmse}] deg"
@@ -395,16 +417,22 @@ def session_info(session_dir: Path) -> SessionInfo:
             problem=why,
             found=found,
         )
+    status = "incomplete"
     try:
-        mode = str(read_meta(path).get("mode", mode))
+        meta = read_meta(path)
     except SessionError as e:
         problem += f"; {e.message}"
+    else:
+        mode = str(meta.get("mode", mode))
+        # Still open, its writer to close it (a summary that exists but cannot be read is not).
+        if not (path / SUMMARY_FILE).exists() and writer_running(meta.get("writer")):
+            status, problem = "running", f"recording, process {meta['writer']['pid']}"
     ticks, duration = _parts_extent(path)
     return SessionInfo(
         name=path.name,
         path=path,
         mode=mode,
-        status="incomplete",
+        status=status,
         duration_s=duration,
         ticks=ticks,
         problem=problem,

@@ -8,7 +8,8 @@ A session folder ``<root>/<YYYYmmdd-HHMMSS>-<mode>[-N]/`` holds (format: docs/se
     signals.parquet/   a Parquet *dataset directory*: part-000000.parquet, part-000001.parquet, ...
     recording.rrd      Rerun 0.41 recording (robot model, joint animation, every signal, events)
     events.jsonl       one JSON object per event, fsynced per event
-    summary.json       written atomically at close; its absence marks an incomplete session
+    summary.json       written atomically at close; its absence marks a session still running
+                       (meta.json's writer process runs) or one whose writer died: incomplete
 
 API::
 
@@ -78,6 +79,7 @@ from exoapp.robot.urdf import ACTIVE_JOINTS
 from exoapp.runtime.signals import BOOL_COLUMNS, COLUMNS, GROUPS, INT_COLUMNS, N_COLUMNS, SLICES
 from exoapp.sessions.atomic import atomic_write_bytes
 from exoapp.sessions.summary import SummaryAccumulator
+from exoapp.sessions.writer import identity as writer_identity
 
 log = logging.getLogger(__name__)
 
@@ -600,6 +602,8 @@ class SessionWriter:
                 "session": path.name,
                 "mode": mode,
                 "created": created,
+                # Which process closes it: while that one runs, the folder is open, not left behind.
+                "writer": writer_identity(),
             }
             atomic_write_bytes(
                 path / META_FILE,
