@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from exoapp.runtime.cpu import OTHER, describe, name_this_thread, shares, snapshot
+from exoapp.runtime.cpu import OTHER, describe, name_this_thread, part_name, shares, snapshot
 
 linux = pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 
@@ -53,6 +53,8 @@ def test_a_named_thread_and_a_child_process_show_with_their_cpu() -> None:
         snap = snapshot()
         mine = [cpu for (_, _), (comm, cpu) in snap.items() if comm == "exo-spinner-wit"]
         assert len(mine) == 1 and mine[0] >= 0.25, snap  # clock ticks of 10 ms
+        # A thread that reports its own CPU time as it ends uses the name the shares give it.
+        assert part_name("spinner-with-a-long-name") in shares({}, snap, 1.0)
         assert any(pid == child.pid for pid, _ in snap), "the child process is in the snapshot"
     finally:
         done.set()

@@ -214,6 +214,9 @@ def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:
     assert np.count_nonzero(np.diff(sig["anomaly_score"][late])) >= 20  # fresh scores keep arriving
     assert np.all(np.isfinite(sig["anomaly_score"])) and np.abs(sig["anomaly_score"][late]).max() > 0.0
     events = [e["kind"] for e in readers.read_events(path)]
-    assert "detector-watch.failed" not in events and "detector.failed" not in events
+    assert "detector-wd.failed" not in events and "detector.failed" not in events
     # 20 scores a second with their gradient: several % of a core, in the process named for it
     assert s["cpu_share"].get("detector", 0.0) > 0.03, s["cpu_share"]
+    # Its watchdog, a thread the control thread started, is counted under its own name, not the
+    # control thread's (Linux names a new thread after its creator).
+    assert "detector-wd" in s["cpu_share"], s["cpu_share"]

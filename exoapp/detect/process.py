@@ -101,7 +101,7 @@ class ProcessLiveDetector:
         self.score = 0.0
         self.grad_tau_e = np.zeros(5)
         self.scored = 0
-        self.worker = Worker("detector-watch", 0.1, self._watch)
+        self.worker = Worker("detector-wd", 0.1, self._watch)
 
     def push(self, s: Any) -> None:
         if self._avg.add(s):

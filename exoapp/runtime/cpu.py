@@ -5,7 +5,9 @@ that watches it, a thread per process worker's messages), one process per proces
 mirroring or passive planner, the live detector) and the recorder. Each part names itself, so
 that ``top -H``, ``ps -L`` and this module tell them apart:
 
-* the control thread ``exo-control`` (:func:`name_this_thread` at its start);
+* the control thread ``exo-control`` (:func:`name_this_thread` at its start), and each worker
+  thread it starts ``exo-<worker name>``, e.g. the detector's watchdog ``exo-detector-wd``
+  (Linux would otherwise give it the control thread's name, and its CPU time with it);
 * each process worker ``exo-<worker name>``, e.g. ``exo-mirror-plan``, ``exo-detector``;
 * the recorder ``exo-recorder``.
 
@@ -35,6 +37,11 @@ def name_this_thread(name: str) -> None:
     thread's name is also the process's in ``ps`` and ``top``. No-op where /proc is not there."""
     with contextlib.suppress(OSError):
         Path(f"/proc/self/task/{threading.get_native_id()}/comm").write_text(name[:COMM_MAX])
+
+
+def part_name(name: str) -> str:
+    """How :func:`shares` names a part that called ``name_this_thread(f"exo-{name}")``."""
+    return f"exo-{name}"[:COMM_MAX][4:]
 
 
 def descendants(pid: int) -> list[int]:
@@ -80,7 +87,8 @@ def shares(
 
     A thread that started after the first snapshot counts from zero. One that ended before the
     second is not in it: such a thread reads its own CPU time (``time.thread_time()``) as it ends
-    and comes in ``ended`` (name -> CPU seconds), as the session's control thread does."""
+    and comes in ``ended`` (name -> CPU seconds), as the session's control thread and its worker
+    threads do."""
     if wall_s <= 0:
         return {}
     used: dict[str, float] = dict(ended or {})

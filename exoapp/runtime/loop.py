@@ -30,6 +30,7 @@ from exoapp.backends.base import Backend, DriveMode
 from exoapp.control.safety import Safety, State
 from exoapp.modes.base import Controller, Mode, Reference, Worker
 from exoapp.runtime.clock import Clock, MissTrace, hold_cpu_latency, machine_steal_s, thread_run_delay_s
+from exoapp.runtime.cpu import name_this_thread, part_name
 from exoapp.runtime.ring import Ring
 from exoapp.runtime.signals import SLICES, TickRecord
 
@@ -112,6 +113,8 @@ class ControlLoop:
         self.trace_cpu_wait = False  # loop.trace_cpu_wait: a MissTrace in realtime runs
         self.cpu_latency_us = -1  # loop.cpu_latency_us, held in realtime runs (-1: no request)
         self._threads: list[threading.Thread] = []
+        # CPU seconds of each worker thread that has ended, by its name in the CPU shares
+        self.worker_cpu_s: dict[str, float] = {}
         # The live anomaly detector (exoapp.detect.live.LiveDetector), set by run_session when
         # cfg.detector.enabled; its push() runs in the tick, its scoring in a worker (issue 7).
         self.detector: Any = None
@@ -131,6 +134,17 @@ class ControlLoop:
             self._threads.append(th)
 
     def _worker_thread(self, w: Worker) -> None:
+        # A Linux thread starts with its creator's name: without its own it would be counted in
+        # the control thread's share of the CPU (summary.json's cpu_share). It ends before the
+        # session reads the shares, so it reports its CPU time itself.
+        name_this_thread(f"exo-{w.name}")
+        try:
+            self._worker_loop(w)
+        finally:
+            name = part_name(w.name)
+            self.worker_cpu_s[name] = self.worker_cpu_s.get(name, 0.0) + time.thread_time()
+
+    def _worker_loop(self, w: Worker) -> None:
         nxt = time.perf_counter()
         while not self.stop_event.is_set() and self.safety.state != State.ESTOPPED:
             try:

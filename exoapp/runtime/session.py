@@ -307,7 +307,8 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                     if progress is not None:
                         progress(loop.t, duration_s)
                 wall_s = time.perf_counter() - wall0
-                cpu_share = cpu_shares(cpu0, cpu_snapshot(), wall_s, control_cpu)  # workers still run
+                ended = {**loop.worker_cpu_s, **control_cpu}  # the threads that have ended...
+                cpu_share = cpu_shares(cpu0, cpu_snapshot(), wall_s, ended)  # ...the processes run on
                 if not recorder_lost:
                     recorder.send_events(events.drain())
             mode_summary: dict[str, Any] = {}
