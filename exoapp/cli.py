@@ -26,7 +26,8 @@ def _report_incomplete(root: Path) -> None:
 
     if not root.is_dir():
         return
-    for info in list_sessions(root):
+    # Before every run: the summaries only, not every part file of every session ever recorded.
+    for info in list_sessions(root, check_parts=False):
         if info.status == "running":
             typer.secho(
                 f"note: session {info.name} is running ({info.problem}): sessions at once share"

@@ -323,6 +323,19 @@ def test_exoapp_sessions_names_each_damage(damaged_sessions: tuple[Path, dict[st
     assert _tree(root) == before
 
 
+def test_the_look_before_each_run_reads_summaries_only(
+    damaged_sessions: tuple[Path, dict[str, Path]],
+) -> None:
+    """`exoapp run` looks for unclosed sessions before it starts: it reads each summary and opens
+    no part file, so a part torn after its session closed shows in `exoapp sessions` only."""
+    from exoapp.sessions import readers
+
+    root, s = damaged_sessions
+    quick = {i.name: i.status for i in readers.list_sessions(root, check_parts=False)}
+    assert quick == {s["good"].name: "complete", s["summary"].name: "incomplete", s["torn"].name: "complete"}
+    assert readers.session_info(s["torn"]).status == "damaged"
+
+
 @pytest.mark.parametrize("which", ["summary", "torn"])
 def test_report_on_a_damaged_session_is_one_line(
     damaged_sessions: tuple[Path, dict[str, Path]], which: str, tmp_path: Path

@@ -353,6 +353,7 @@ def test_random_session_files(files: dict[str, bytes]) -> None:
         ):
             with contextlib.suppress(ExoappError):
                 read(s)
-        info = readers.session_info(s)  # never raises
-        assert info.status in ("complete", "aborted", "incomplete", "damaged") or info.status
+        # Never raises, whatever the files hold (a random summary.json may give any status).
+        for check_parts in (True, False):
+            assert readers.session_info(s, check_parts=check_parts).name == s.name
         assert [i.name for i in readers.list_sessions(root)] == [s.name]

@@ -385,8 +385,13 @@ def _looks_like_session(path: Path) -> bool:
     )
 
 
-def session_info(session_dir: Path) -> SessionInfo:
-    """The :class:`SessionInfo` of one folder; never raises for a damaged session."""
+def session_info(session_dir: Path, *, check_parts: bool = True) -> SessionInfo:
+    """The :class:`SessionInfo` of one folder; never raises for a damaged session.
+
+    ``check_parts``: whether a closed session's part files are checked for damage (each is
+    opened: a few milliseconds a minute of recording). Without it a session whose summary is whole
+    is taken at its summary's word, which is what a quick look for unclosed sessions needs.
+    """
     path = Path(session_dir)
     found = tuple(sorted(p.name for p in path.iterdir())) if path.is_dir() else ()
     m = _NAME_RE.match(path.name)
@@ -402,7 +407,7 @@ def session_info(session_dir: Path) -> SessionInfo:
         # A recorder whose control process died closes the session itself, marked incomplete
         # with the reason: the operator's note after a crash says it rather than "no summary".
         why = "" if status == "complete" else str(s.get("error") or s.get("stopped_by") or "")
-        torn = _damaged_parts(path, s.get("signals_parts"))
+        torn = _damaged_parts(path, s.get("signals_parts")) if check_parts else ""
         if torn:  # the summary is whole but a part was damaged after it was written
             status, why = "damaged", torn
         return SessionInfo(
@@ -496,12 +501,14 @@ def _parts_extent(path: Path) -> tuple[int | None, float | None]:
     return rows, (float(t_hi - t_lo) if t_hi >= t_lo else None)
 
 
-def list_sessions(root: Path) -> list[SessionInfo]:
+def list_sessions(root: Path, *, check_parts: bool = True) -> list[SessionInfo]:
     """Every session folder under ``root``, oldest first; damaged ones are listed as incomplete."""
     root = Path(root)
     if not root.is_dir():
         return []
-    return [session_info(p) for p in sorted(root.iterdir()) if _looks_like_session(p)]
+    return [
+        session_info(p, check_parts=check_parts) for p in sorted(root.iterdir()) if _looks_like_session(p)
+    ]
 
 
 __all__ = [
