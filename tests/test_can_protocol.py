@@ -86,10 +86,13 @@ def test_reply_round_trip(r: MitRanges, motor_id: int, temp: int, err: int, data
     assert abs(out.p_rad - _clip(p, -r.p_max_rad, r.p_max_rad)) <= res["p_rad"] * 1.000001
     assert abs(out.v_rad_s - _clip(v, -r.v_max_rad_s, r.v_max_rad_s)) <= res["v_rad_s"] * 1.000001
     assert abs(out.t_Nm - _clip(t, -r.t_max_Nm, r.t_max_Nm)) <= res["t_Nm"] * 1.000001
-    # A saturated position or velocity is flagged: the truth may lie beyond the range.
-    assert out.at_edge == (abs(p) >= r.p_max_rad or abs(v) >= r.v_max_rad_s or out.at_edge)
-    if abs(p) > r.p_max_rad or abs(v) > r.v_max_rad_s:
+    # A saturated position or velocity (at the range's edge or past it) is flagged: the truth may
+    # lie beyond the range; and only a value within a step of an edge is.
+    if abs(p) >= r.p_max_rad or abs(v) >= r.v_max_rad_s:
         assert out.at_edge
+    if out.at_edge:
+        step = 1.000001
+        assert abs(p) >= r.p_max_rad - step * res["p_rad"] or abs(v) >= r.v_max_rad_s - step * res["v_rad_s"]
 
 
 def test_manual_bytes() -> None:
