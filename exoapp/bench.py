@@ -41,6 +41,7 @@ from exoapp.runtime.clock import (
     steal_share,
     thread_run_delay_s,
 )
+from exoapp.runtime.cpu import other_sessions
 from exoapp.versions import package_versions
 
 NOT_YET = "not implemented yet (issue {n})"
@@ -529,6 +530,10 @@ def run_bench(
         "mode": mode,
         "trace_cpu_wait": trace_cpu_wait,
     }
+    # Another session's load would be in every figure: say so now, and in the results.
+    others = set(other_sessions())
+    if others:
+        say(f"warning: another exoapp session is running (process {', '.join(map(str, sorted(others)))})")
     with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
         root = Path(d)
         say(f"bare loop, {duration_s:.0f} s")
@@ -557,6 +562,7 @@ def run_bench(
         got = signals_numpy(session_dir, ["late_s", "ctrl_s"])
         late_all = got["late_s"]
         late["p99_9"] = float(np.percentile(late_all, 99.9))
+        others.update(other_sessions())
         say(f"bare loop again, {duration_s:.0f} s")
         bare_after = bare_loop(duration_s, *loop_args)
         best = bare_best(bare, bare_after)
@@ -625,6 +631,8 @@ def run_bench(
         from exoapp.report.bench import time_report
 
         out["report"] = time_report(next((root / "mem").iterdir()))
+    others.update(other_sessions())
+    out["other_sessions"] = sorted(others)  # other exoapp sessions seen on this machine meanwhile
     out["targets"] = targets(out)
     return out
 
@@ -720,7 +728,12 @@ def append_history(result: dict[str, Any], path: Path) -> dict[str, Any] | None:
 def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
     """A readable report; with a previous run on this machine, the change beside each target."""
     at = f"  commit {r['commit']}" if r.get("commit") else ""
-    lines = [f"exoapp bench  {r['date']}{at}  {r['machine']['cpu']} ({r['machine']['cores']} cores)", ""]
+    lines = [f"exoapp bench  {r['date']}{at}  {r['machine']['cpu']} ({r['machine']['cores']} cores)"]
+    if r.get("other_sessions"):
+        pids = ", ".join(map(str, r["other_sessions"]))
+        lines.append(f"warning: other exoapp sessions ran on this machine meanwhile (process {pids}):")
+        lines.append("  every figure below includes their load")
+    lines.append("")
     lo, bare = r["loop"]["exoapp"], r["loop"]["bare"]
 
     def us(x: float | None) -> str:

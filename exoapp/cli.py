@@ -20,22 +20,15 @@ app = typer.Typer(
 
 
 def _report_incomplete(root: Path) -> None:
-    """After a crash, say what the last runs left behind (their files are kept as they are), and
-    whether another session is running now."""
+    """After a crash, say what the last runs left behind (their files are kept as they are)."""
     from exoapp.sessions.readers import list_sessions
 
     if not root.is_dir():
         return
     # Before every run: the summaries only, not every part file of every session ever recorded.
+    # A running one is not left behind (_report_other_sessions says that one runs).
     for info in list_sessions(root, check_parts=False):
-        if info.status == "running":
-            typer.secho(
-                f"note: session {info.name} is running ({info.problem}): sessions at once share"
-                " this machine's CPUs, and a realtime one may miss deadlines",
-                fg=typer.colors.YELLOW,
-                err=True,
-            )
-        elif info.status != "complete":
+        if info.status not in ("complete", "running"):
             what = f"{info.ticks} ticks" if info.ticks else "no ticks"
             typer.secho(
                 f"note: session {info.name} is {info.status} ({what}; {info.problem or 'no summary'});"
@@ -43,6 +36,20 @@ def _report_incomplete(root: Path) -> None:
                 fg=typer.colors.YELLOW,
                 err=True,
             )
+
+
+def _report_other_sessions() -> None:
+    """Whether another exoapp session runs on this machine now, whatever its sessions folder."""
+    from exoapp.runtime.cpu import other_sessions
+
+    pids = other_sessions()
+    if pids:
+        typer.secho(
+            f"note: another exoapp session is running on this machine (process {', '.join(map(str, pids))}):"
+            " sessions at once share its CPUs, and a realtime one beside another misses deadlines",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
 
 
 def _fail(e: ExoappError) -> None:
@@ -111,6 +118,7 @@ def run(
     from exoapp.runtime.session import RunOptions, run_session
 
     _report_incomplete(sessions)
+    _report_other_sessions()
     try:
         opts = RunOptions(
             mode=mode,

@@ -318,9 +318,27 @@ def timing_verdict(bare: dict[str, Any], overrun_burst: int, duration_s: float, 
     return Check("loop timing", WARN, detail + stolen, fix)
 
 
+def _other_sessions() -> Check:
+    """Another session's load is in every timing figure measured beside it (the one below too)."""
+    from exoapp.runtime.cpu import other_sessions
+
+    pids = other_sessions()
+    if not pids:
+        return Check("other sessions", OK, "no other exoapp session is running on this machine")
+    which = ", ".join(map(str, pids))
+    return Check(
+        "other sessions",
+        WARN,
+        f"exoapp sessions are running on this machine now (process {which}); the loop timing below"
+        " measures the machine with their load",
+        "let them end before measuring, and run one session at a time",
+    )
+
+
 def _timing(duration_s: float = 2.0) -> Check:
     """Measured, not inferred: steal and preemption say what can stall the loop, this says whether
-    it stalls now. Nothing else of exoapp runs meanwhile, so it is the best a session could do."""
+    it stalls now. Nothing else of this process runs meanwhile, so it is the best a session could
+    do (another session running beside it is the check before this one)."""
     from exoapp.bench import bare_loop
     from exoapp.config import AppConfig
 
@@ -370,5 +388,5 @@ def _can() -> Check:
 
 def run(root: Path, sessions: Path) -> list[Check]:
     machine = [_sessions(sessions), _realtime(), _cpu_latency(), _preemption(), _hypervisor()]
-    machine += [_page_reporting(), _timing(), _can()]
+    machine += [_page_reporting(), _other_sessions(), _timing(), _can()]
     return [*_versions(), *_weights(root), _urdf(), _dataset(), *machine]

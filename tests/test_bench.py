@@ -165,6 +165,11 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     host["loop"]["bare_after"] = {**after, "steal_s": 1.8, "steal_share": 0.015}
     assert "more than 1 % of the CPU time during: bare loop after it; more of" in table(host, None)
     assert ("stopped safely on its own" in text) == (ex["stopped_by"] != "end of session")
+    # another exoapp session on the machine meanwhile: in the JSON and at the table's head
+    assert isinstance(r["other_sessions"], list)
+    assert ("every figure below includes their load" in text) == bool(r["other_sessions"])
+    crowded = table({**r, "other_sessions": [4242]}, None).splitlines()
+    assert "(process 4242)" in crowded[1] and "includes their load" in crowded[2]
     early = {**ex, "stopped_by": "the planner stopped", "ticks": 900}
     stopped = {**r, "loop": {**r["loop"], "exoapp": early}}
     assert "stopped safely on its own (the planner stopped) after 900 ticks" in table(stopped, None)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -10,7 +13,16 @@ from pathlib import Path
 
 import pytest
 
-from exoapp.runtime.cpu import OTHER, describe, name_this_thread, part_name, shares, snapshot
+from exoapp.runtime.cpu import (
+    OTHER,
+    descendants,
+    describe,
+    name_this_thread,
+    other_sessions,
+    part_name,
+    shares,
+    snapshot,
+)
 
 linux = pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 
@@ -61,3 +73,59 @@ def test_a_named_thread_and_a_child_process_show_with_their_cpu() -> None:
         th.join()
         child.kill()
         child.wait()
+
+
+# A process that is not ours (started by a child that exits at once, so it is no descendant of
+# this one), naming its main thread; with "recorder", it starts a child named exo-recorder instead.
+_ORPHAN = """
+import subprocess, sys
+code = '''
+import subprocess, sys, time
+def name(n):
+    open("/proc/self/comm", "w").write(n)
+if sys.argv[1] == "control":
+    name("exo-control")
+else:
+    subprocess.Popen([sys.executable, "-c", "open('/proc/self/comm', 'w').write('exo-recorder'); "
+                      "import time; time.sleep(20)"])
+print("ready", flush=True)
+time.sleep(20)
+'''
+p = subprocess.Popen([sys.executable, "-c", code, sys.argv[1]], stdout=sys.stdout)
+print(p.pid, flush=True)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/comm").exists(), reason="needs /proc")
+@pytest.mark.parametrize("part", ["control", "recorder"])
+def test_other_sessions_on_the_machine_are_found_but_not_ours(part: str) -> None:
+    before = set(other_sessions())  # the machine may run others: only the change is asserted
+    child = subprocess.Popen([sys.executable, "-c", _ORPHAN, part], stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None
+    pid = int(child.stdout.readline())
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        child.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while pid not in other_sessions() and time.monotonic() < deadline:
+            time.sleep(0.05)  # the recorder child names itself after it starts
+        assert pid in set(other_sessions()) - before
+    finally:
+        for p in [*descendants(pid), pid]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGKILL)
+    # A thread of this process named exo-control is this process's own session: not "other".
+    done = threading.Event()
+
+    def control() -> None:
+        name_this_thread("exo-control")
+        done.wait(10)
+
+    th = threading.Thread(target=control)
+    th.start()
+    try:
+        time.sleep(0.05)
+        assert os.getpid() not in other_sessions()
+    finally:
+        done.set()
+        th.join()

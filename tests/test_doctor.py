@@ -58,7 +58,14 @@ def test_the_hypervisors_share_is_steal_over_all_cpu_time() -> None:
 def test_doctor_reports_the_kernel_the_hypervisor_and_the_loop_timing(tmp_path: Path) -> None:
     checks = {c.name: c for c in run(ROOT, tmp_path / "s")}
     assert "missed deadlines" in checks["loop timing"].detail  # measured for 2 s, whatever it finds
-    machine = ("CPU wake-up latency", "kernel preemption", "hypervisor", "host memory reclaim", "loop timing")
+    machine = (
+        "CPU wake-up latency",
+        "kernel preemption",
+        "hypervisor",
+        "host memory reclaim",
+        "other sessions",
+        "loop timing",
+    )
     for name in machine:
         assert checks[name].status in (OK, WARN) and checks[name].detail
         assert checks[name].status == OK or checks[name].fix  # a warning says what to do

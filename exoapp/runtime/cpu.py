@@ -62,6 +62,36 @@ def descendants(pid: int) -> list[int]:
     return out
 
 
+def other_sessions() -> list[int]:
+    """The exoapp sessions running on this machine, by the id of their ``exoapp run`` process,
+    other than this process's own (and those it started).
+
+    A session is a process with an ``exo-control`` thread (its control task runs), or the parent
+    of an ``exo-recorder`` process (the session is open: its models may still be loading, or its
+    files being completed). Two sessions share the machine's CPUs, so every realtime figure
+    measured beside another is partly that one's (``exoapp run``, ``exoapp doctor`` and
+    ``exoapp bench`` say so). Empty where /proc is not there.
+    """
+    mine = {os.getpid(), *descendants(os.getpid())}
+    found: set[int] = set()
+    for proc in Path("/proc").glob("[0-9]*"):
+        pid = int(proc.name)
+        if pid in mine:
+            continue
+        try:
+            comm = (proc / "comm").read_text().strip()
+            if comm == "exo-recorder":
+                ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                if ppid not in mine and ppid > 1:
+                    found.add(ppid)
+                continue
+            if any((t / "comm").read_text().strip() == "exo-control" for t in (proc / "task").iterdir()):
+                found.add(pid)
+        except (OSError, ValueError, IndexError):  # it ended while we looked
+            continue
+    return sorted(found)
+
+
 def snapshot(pid: int | None = None) -> Snapshot:
     """Name and CPU seconds of every thread of ``pid`` (default: this process) and its descendants."""
     root = os.getpid() if pid is None else pid

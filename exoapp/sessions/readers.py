@@ -162,8 +162,8 @@ def read_summary(session_dir: Path) -> dict[str, Any]:
 def _writer(path: Path) -> Any:
     """``meta.json``'s writer (:mod:`exoapp.sessions.writer`), or None where it cannot be read."""
     try:
-        return json.loads((path / META_FILE).read_text(encoding="utf-8")).get("writer")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return read_meta(path).get("writer")
+    except SessionError:
         return None
 
 
