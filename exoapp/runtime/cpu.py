@@ -44,22 +44,39 @@ def part_name(name: str) -> str:
     return f"exo-{name}"[:COMM_MAX][4:]
 
 
-def descendants(pid: int) -> list[int]:
-    """Every live process below ``pid`` (children, their children ...), from /proc."""
-    parents: dict[int, list[int]] = {}
+def stat_fields(text: str) -> list[str]:
+    """The fields of a ``/proc/PID/stat`` (or ``task/TID/stat``) line after the command name,
+    which is in parentheses and may hold spaces or parentheses itself: [0] is field 3 (state),
+    [1] the parent's id, [11] and [12] utime and stime, [19] the start time (clock ticks)."""
+    return text[text.rindex(")") + 2 :].split()
+
+
+def _parents() -> dict[int, int]:
+    """Every live process's parent id, from /proc."""
+    out: dict[int, int] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            text = stat.read_text()
-        except OSError:  # it exited while we looked
+            out[int(stat.parent.name)] = int(stat_fields(stat.read_text())[1])
+        except (OSError, ValueError, IndexError):  # it exited while we looked
             continue
-        ppid = int(text.rsplit(")", 1)[1].split()[1])  # after "(comm)": state, ppid
-        parents.setdefault(ppid, []).append(int(stat.parent.name))
+    return out
+
+
+def _below(pid: int, parents: dict[int, int]) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for p, ppid in parents.items():
+        children.setdefault(ppid, []).append(p)
     out, todo = [], [pid]
     while todo:
-        for c in parents.get(todo.pop(), []):
+        for c in children.get(todo.pop(), []):
             out.append(c)
             todo.append(c)
     return out
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (children, their children ...), from /proc."""
+    return _below(pid, _parents())
 
 
 def other_sessions() -> list[int]:
@@ -72,22 +89,20 @@ def other_sessions() -> list[int]:
     measured beside another is partly that one's (``exoapp run``, ``exoapp doctor`` and
     ``exoapp bench`` say so). Empty where /proc is not there.
     """
-    mine = {os.getpid(), *descendants(os.getpid())}
+    parents = _parents()
+    mine = {os.getpid(), *_below(os.getpid(), parents)}
     found: set[int] = set()
-    for proc in Path("/proc").glob("[0-9]*"):
-        pid = int(proc.name)
+    for pid, ppid in parents.items():
         if pid in mine:
             continue
+        proc = Path(f"/proc/{pid}")
         try:
-            comm = (proc / "comm").read_text().strip()
-            if comm == "exo-recorder":
-                ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if (proc / "comm").read_text().strip() == "exo-recorder":
                 if ppid not in mine and ppid > 1:
                     found.add(ppid)
-                continue
-            if any((t / "comm").read_text().strip() == "exo-control" for t in (proc / "task").iterdir()):
+            elif any((t / "comm").read_text().strip() == "exo-control" for t in (proc / "task").iterdir()):
                 found.add(pid)
-        except (OSError, ValueError, IndexError):  # it ended while we looked
+        except OSError:  # it ended while we looked
             continue
     return sorted(found)
 
@@ -104,7 +119,7 @@ def snapshot(pid: int | None = None) -> Snapshot:
             except OSError:  # the thread ended while we looked
                 continue
             comm = text[text.index("(") + 1 : text.rindex(")")]
-            fields = text[text.rindex(")") + 2 :].split()  # from field 3, state
+            fields = stat_fields(text)
             out[(p, int(task.name))] = (comm, (int(fields[11]) + int(fields[12])) / tick)  # utime, stime
     return out
 

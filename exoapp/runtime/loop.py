@@ -113,8 +113,9 @@ class ControlLoop:
         self.trace_cpu_wait = False  # loop.trace_cpu_wait: a MissTrace in realtime runs
         self.cpu_latency_us = -1  # loop.cpu_latency_us, held in realtime runs (-1: no request)
         self._threads: list[threading.Thread] = []
-        # CPU seconds of each worker thread that has ended, by its name in the CPU shares
-        self.worker_cpu_s: dict[str, float] = {}
+        # CPU seconds of each of the loop's threads that has ended (its worker threads, and the
+        # control thread as the session records it), by its name in the CPU shares
+        self.thread_cpu_s: dict[str, float] = {}
         # The live anomaly detector (exoapp.detect.live.LiveDetector), set by run_session when
         # cfg.detector.enabled; its push() runs in the tick, its scoring in a worker (issue 7).
         self.detector: Any = None
@@ -142,7 +143,7 @@ class ControlLoop:
             self._worker_loop(w)
         finally:
             name = part_name(w.name)
-            self.worker_cpu_s[name] = self.worker_cpu_s.get(name, 0.0) + time.thread_time()
+            self.thread_cpu_s[name] = self.thread_cpu_s.get(name, 0.0) + time.thread_time()
 
     def _worker_loop(self, w: Worker) -> None:
         nxt = time.perf_counter()

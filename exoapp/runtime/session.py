@@ -268,8 +268,6 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
             )
             mode.enter(ctx)
 
-            control_cpu: dict[str, float] = {}
-
             def control() -> None:
                 name_this_thread("exo-control")  # ps, top and the CPU shares below tell it apart
                 try:
@@ -279,7 +277,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                     safety.estop(f"control task crashed: {type(e).__name__}: {e}")
                     loop.stop_event.set()
                 finally:
-                    control_cpu["control"] = time.thread_time()  # this thread's, all of it
+                    loop.thread_cpu_s["control"] = time.thread_time()  # this thread's, all of it
 
             def operator_stop(why: str) -> None:
                 events("operator.stop", why)
@@ -307,8 +305,8 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                     if progress is not None:
                         progress(loop.t, duration_s)
                 wall_s = time.perf_counter() - wall0
-                ended = {**loop.worker_cpu_s, **control_cpu}  # the threads that have ended...
-                cpu_share = cpu_shares(cpu0, cpu_snapshot(), wall_s, ended)  # ...the processes run on
+                # the loop's threads have ended and said their CPU time; the processes run on
+                cpu_share = cpu_shares(cpu0, cpu_snapshot(), wall_s, dict(loop.thread_cpu_s))
                 if not recorder_lost:
                     recorder.send_events(events.drain())
             mode_summary: dict[str, Any] = {}

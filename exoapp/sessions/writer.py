@@ -19,15 +19,14 @@ import socket
 from pathlib import Path
 from typing import Any
 
+from exoapp.runtime.cpu import stat_fields
+
 
 def _start_ticks(pid: int) -> int | None:
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat_fields(Path(f"/proc/{pid}/stat").read_text())[19])  # field 22: starttime
     except OSError:
         return None
-    # The command name (field 2) is in parentheses and may hold spaces or parentheses itself.
-    fields = stat[stat.rindex(")") + 2 :].split()
-    return int(fields[19])  # field 22 of the whole line: starttime
 
 
 def _boot_id() -> str | None:
