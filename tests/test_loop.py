@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 import time
 from pathlib import Path
 
@@ -142,6 +143,53 @@ def test_inline_worker_runs_at_its_period_in_fast_mode() -> None:
     loop.add_worker(Worker("probe", 0.1, calls.append))
     loop.run(1.0)
     np.testing.assert_allclose(calls, np.arange(10) * 0.1, atol=1e-9)
+
+
+class _RealtimeSimClock(SimClock):
+    realtime = True  # the loop's realtime paths (worker threads, the trace), on the fake clock
+
+
+def test_realtime_first_tick_waits_for_the_worker_threads_first_calls() -> None:
+    """A worker thread holds the GIL while it starts: the first tick starts after its first
+    call, not under it. The fake clock ticks no real time, so without the wait the 50 ticks
+    would be done before the worker's first call of 50 ms ends."""
+    loop, be, _, _ = _loop({})
+    loop.clock = be.clock = _RealtimeSimClock()
+    writes_at_call: list[int] = []
+
+    def probe(t: float) -> None:
+        if not writes_at_call:
+            time.sleep(0.05)
+        writes_at_call.append(be.writes)
+
+    loop.add_worker(Worker("probe", 0.01, probe))
+    loop.run(0.05)
+    assert writes_at_call and writes_at_call[0] == 0
+
+
+def test_realtime_start_goes_on_without_a_worker_that_fails_or_hangs(monkeypatch: pytest.MonkeyPatch) -> None:
+    import exoapp.runtime.loop as loop_mod
+
+    monkeypatch.setattr(loop_mod, "WORKER_START_S", 0.05)
+    loop, be, _, ev = _loop({})
+    loop.clock = be.clock = _RealtimeSimClock()
+    hold = threading.Event()
+
+    def broken(t: float) -> None:
+        raise RuntimeError("no model")
+
+    loop.add_worker(Worker("broken", 0.01, broken))
+    loop.add_worker(Worker("stuck", 0.01, lambda t: hold.wait(5.0)))
+    t0 = time.monotonic()
+    try:
+        loop.run(1.0)
+    finally:
+        hold.set()
+    assert time.monotonic() - t0 < 3.0  # neither held the start for long
+    kinds = [e[2] for e in ev.drain()]
+    assert "loop.worker_slow_start" in kinds
+    assert "broken" in loop.stats.worker_errors  # the failure still stops the robot safely
+    assert loop.stats.stopped_by == "worker broken failed: RuntimeError: no model"
 
 
 def test_ring_buffer_wraps_and_counts_drops() -> None:

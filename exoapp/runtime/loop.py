@@ -42,6 +42,7 @@ _I_FLAGS, _I_TICK_S = SLICES["safety_flags"].start, SLICES["tick_s"].start
 _I_CTRL_S = SLICES["ctrl_s"].start
 _TORQUE = DriveMode.TORQUE
 _OFF = DriveMode.OFF
+WORKER_START_S = 2.0  # the longest the first tick waits for the worker threads' first calls
 _ESTOPPED = State.ESTOPPED
 
 
@@ -129,23 +130,44 @@ class ControlLoop:
         self.ctrl = ctrl
 
     def _start_worker_threads(self) -> None:
+        """Start each worker's thread and wait until its first call is done (at most
+        ``WORKER_START_S``), before the first tick.
+
+        A new thread still holds the GIL for its start-up and first call. Were the first tick
+        running then, it would wait for the GIL, and if the OS had put the new thread aside for
+        another process, it would wait until the thread got a CPU again: the first tick of a
+        realtime mirroring session waited 8.6 ms so, with 0.3 ms of its own CPU time, and one
+        stopped on the overrun rule (docs/runtime.md, "Starting")."""
+        started = []
         for w in self.workers:
-            th = threading.Thread(target=self._worker_thread, args=(w,), name=f"exoapp-{w.name}", daemon=True)
+            first = threading.Event()
+            th = threading.Thread(
+                target=self._worker_thread, args=(w, first), name=f"exoapp-{w.name}", daemon=True
+            )
             th.start()
             self._threads.append(th)
+            started.append((w, first))
+        t_end = time.monotonic() + WORKER_START_S
+        for w, first in started:
+            if not first.wait(max(0.0, t_end - time.monotonic())):
+                self.events(
+                    "loop.worker_slow_start",
+                    f"worker {w.name}: its first call took over {WORKER_START_S:.0f} s; ticking without it",
+                )
 
-    def _worker_thread(self, w: Worker) -> None:
+    def _worker_thread(self, w: Worker, first: threading.Event) -> None:
         # A Linux thread starts with its creator's name: without its own it would be counted in
         # the control thread's share of the CPU (summary.json's cpu_share). It ends before the
         # session reads the shares, so it reports its CPU time itself.
         name_this_thread(f"exo-{w.name}")
         try:
-            self._worker_loop(w)
+            self._worker_loop(w, first)
         finally:
+            first.set()  # a worker that failed (or never ran) holds up nothing
             name = part_name(w.name)
             self.thread_cpu_s[name] = self.thread_cpu_s.get(name, 0.0) + time.thread_time()
 
-    def _worker_loop(self, w: Worker) -> None:
+    def _worker_loop(self, w: Worker, first: threading.Event) -> None:
         nxt = time.perf_counter()
         while not self.stop_event.is_set() and self.safety.state != State.ESTOPPED:
             try:
@@ -153,6 +175,7 @@ class ControlLoop:
             except Exception as e:  # a failed worker must stop the robot, not vanish
                 self._worker_failed(w, e)
                 return
+            first.set()
             nxt += w.period_s
             delay = nxt - time.perf_counter()
             if delay > 0:
