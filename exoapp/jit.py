@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numba
+import numpy as np
 
 
 def njit(signature: str) -> Callable[[Callable[..., Any]], Any]:
@@ -50,3 +51,15 @@ def njit_helper(fn: Callable[..., Any]) -> Any:
     """A function the kernels call (numba.njit without a signature: it is compiled with, and
     inlined into, the eager kernel that calls it, so it costs nothing at the call site)."""
     return numba.njit(cache=True, error_model="numpy", fastmath=False, inline="always")(fn)
+
+
+@njit("void(f8[:])")
+def _any_stride(a: np.ndarray) -> None:
+    pass
+
+
+# A kernel that takes ``f8[:]`` (any stride) and is handed a C-contiguous array needs numba to
+# find and register that conversion the first time, in Python: half of the
+# controller's first call, which fell in the session's first tick. numba registers a
+# conversion once per process, for every kernel, so one call here at import does it.
+_any_stride(np.zeros(1))
