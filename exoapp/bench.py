@@ -837,6 +837,11 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         else:
             cpu = f"  ({v['cpu_p99_us']:.1f})" if v.get("cpu_p99_us") is not None else ""
             lines.append(f"  {k:<32}{v['p50_us']:8.1f} {v['p99_us']:8.1f}{cpu}")
+            if (g := v.get("score_and_grad")) is not None:  # what the live detector computes
+                lines.append(
+                    f"    {'with its gradient (live)':<30}{g['p50_us']:8.1f} {g['p99_us']:8.1f}"
+                    "  (each live score: 20 a second)"
+                )
     cm = r.get("components_machine") or {}
     if cm.get("others_cpu_s") is not None:
         lines.append(

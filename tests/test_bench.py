@@ -151,6 +151,13 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert "exoapp's session used CPU (of one core): " in text and "mirror-plan" in text
     assert "bare loop before it" in text and "bare loop after it" in text
     assert "the targets compare exoapp with the bare loops' best" in text
+    # the detector's target is one score; the live detector also computes its gradient: shown too
+    g = r["components"]["detector_score"].get("score_and_grad")
+    gradient_row = [ln for ln in text.splitlines() if "with its gradient (live)" in ln]
+    if g is None:  # no weights: a note instead
+        assert not gradient_row
+    else:
+        assert len(gradient_row) == 1 and f"{g['p99_us']:.1f}" in gradient_row[0]
     for d in (ex, before, after, loaded):  # the hypervisor's share of the CPU time over each loop
         assert d["steal_share"] == steal_share(d["steal_s"], d["ticks"] / 1000.0)
     said = "so their p99 figures measure the host, not the code"
