@@ -46,8 +46,11 @@ def one(root: Path, duration_s: float, work: dict) -> dict:  # type: ignore[type
     cmd += ["--sessions", str(root)]
     for k, v in work["mode_options"].items():
         cmd += ["--option", f"{k}={v}"]
-    subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
-    (d,) = set(root.glob("*-mirror")) - before
+    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=False)
+    made = set(root.glob("*-mirror")) - before
+    if len(made) != 1:
+        sys.exit(f"the session did not start (exit {done.returncode}): {done.stderr.strip()[-500:]}")
+    (d,) = made
     sig = signals_numpy(d, ["tick_s", "late_s", "ctrl_s"])
     first = sig["late_s"][:100]
     return {

@@ -42,8 +42,8 @@ _I_FLAGS, _I_TICK_S = SLICES["safety_flags"].start, SLICES["tick_s"].start
 _I_CTRL_S = SLICES["ctrl_s"].start
 _TORQUE = DriveMode.TORQUE
 _OFF = DriveMode.OFF
-WORKER_START_S = 2.0  # the longest the first tick waits for the worker threads' first calls
 _ESTOPPED = State.ESTOPPED
+WORKER_START_S = 2.0  # the longest the first tick waits for the worker threads' first calls
 
 
 @dataclass
@@ -136,8 +136,8 @@ class ControlLoop:
         A new thread still holds the GIL for its start-up and first call. Were the first tick
         running then, it would wait for the GIL, and if the OS had put the new thread aside for
         another process, it would wait until the thread got a CPU again: the first tick of a
-        realtime mirroring session waited 8.6 ms so, with 0.3 ms of its own CPU time, and one
-        stopped on the overrun rule (docs/runtime.md, "Starting")."""
+        realtime mirroring session waited 8.6 ms so, with 0.3 ms of its own CPU time
+        (docs/runtime.md, "Starting")."""
         started = []
         for w in self.workers:
             first = threading.Event()
@@ -175,7 +175,8 @@ class ControlLoop:
             except Exception as e:  # a failed worker must stop the robot, not vanish
                 self._worker_failed(w, e)
                 return
-            first.set()
+            if not first.is_set():
+                first.set()
             nxt += w.period_s
             delay = nxt - time.perf_counter()
             if delay > 0:
