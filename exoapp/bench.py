@@ -431,11 +431,14 @@ def session_run(
 
     samples: list[tuple[float, int]] = []
     done = threading.Event()
+    # Every 0.5 s in the bench's 10-minute session; often enough that a short one (a --fast
+    # session of a few seconds can end in one or two seconds of wall time) still gives a slope.
+    every_s = min(0.5, max(0.02, duration_s / 100.0))
 
     def sampler() -> None:
         t0 = time.monotonic()
         me = os.getpid()
-        while not done.wait(0.5):
+        while not done.wait(every_s):
             rss = _rss_bytes(me) + sum(_rss_bytes(c) for c in _children(me))
             samples.append((time.monotonic() - t0, rss))
 
@@ -480,7 +483,7 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
     faster than real time, so what grows per chunk written shows up per wall minute, what grows
     per tick per session minute. ``flat`` needs both below 1 MB/min.
     """
-    if len(samples) < 4:
+    if not samples:
         return {
             "peak_rss_MB": None,
             "growth_MB_per_min": None,
@@ -489,6 +492,15 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
         }
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1] for s in samples]) / 2**20
+    if len(samples) < 4:  # a session too short for a slope (one sample every 0.5 s): the peak only
+        return {
+            "peak_rss_MB": float(rss.max()),
+            "rss_start_MB": float(rss[0]),
+            "rss_end_MB": float(rss[-1]),
+            "growth_MB_per_min": None,
+            "growth_MB_per_session_min": None,
+            "flat": None,
+        }
     half = t >= t[-1] / 2  # after warm-up: ring buffers full, caches filled
     slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if half.sum() >= 3 else None
     # Control time runs session_s / wall_s times faster than the samples' clock.
@@ -866,9 +878,10 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f"--fast real-time factor ({r['mode']}, with the models): {f['realtime_factor_with_models']:.1f}x"
         )
     m = r["memory"]
+    growth = m.get("growth_MB_per_min")
     lines.append(
         f"memory over {m['session_s']:.0f} s: peak {m['peak_rss_MB']:.0f} MB, growth "
-        f"{m['growth_MB_per_min']:.2f} MB/min"
+        + (f"{growth:.2f} MB/min" if growth is not None else "n/a (too short a session for a slope)")
         if m["peak_rss_MB"] is not None
         else "memory: n/a"
     )

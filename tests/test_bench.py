@@ -253,3 +253,17 @@ def test_measured_alone_sees_another_process_busy() -> None:
         spin.wait()
     assert "slept" in out and m["wall_s"] >= 1.0 and m["own_cpu_s"] < 0.2
     assert m["others_cpu_s"] >= 0.6  # the spinner had a core for the whole second
+
+
+def test_memory_figures_give_the_peak_of_a_session_too_short_for_a_slope() -> None:
+    from exoapp.bench import memory_figures
+
+    mb = 2**20
+    few = memory_figures([(0.5, 700 * mb), (1.0, 720 * mb)], 3.0)
+    assert few["peak_rss_MB"] == 720.0 and few["growth_MB_per_min"] is None and few["flat"] is None
+    assert memory_figures([], 3.0)["peak_rss_MB"] is None
+    steady = memory_figures([(0.5 * i, 700 * mb) for i in range(1, 9)], 4.0)
+    assert steady["peak_rss_MB"] == 700.0 and steady["growth_MB_per_min"] == pytest.approx(0.0, abs=1e-9)
+    assert steady["flat"] is True
+    growing = memory_figures([(0.5 * i, (700 + 10 * i) * mb) for i in range(1, 9)], 4.0)
+    assert growing["growth_MB_per_min"] == pytest.approx(1200.0) and growing["flat"] is False
