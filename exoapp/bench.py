@@ -492,17 +492,9 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
         }
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1] for s in samples]) / 2**20
-    if len(samples) < 4:  # a session too short for a slope (one sample every 0.5 s): the peak only
-        return {
-            "peak_rss_MB": float(rss.max()),
-            "rss_start_MB": float(rss[0]),
-            "rss_end_MB": float(rss[-1]),
-            "growth_MB_per_min": None,
-            "growth_MB_per_session_min": None,
-            "flat": None,
-        }
+    enough = len(samples) >= 4  # fewer: a session too short for a slope, the peak only
     half = t >= t[-1] / 2  # after warm-up: ring buffers full, caches filled
-    slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if half.sum() >= 3 else None
+    slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if enough and half.sum() >= 3 else None
     # Control time runs session_s / wall_s times faster than the samples' clock.
     speed = session_s / float(t[-1]) if session_s and t[-1] > 0 else None
     per_session = slope / speed if slope is not None and speed else None
@@ -512,7 +504,9 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
         "rss_end_MB": float(rss[-1]),
         "growth_MB_per_min": slope,
         "growth_MB_per_session_min": per_session,
-        "flat": slope is not None and abs(slope) < 1.0 and (per_session is None or abs(per_session) < 1.0),
+        "flat": (slope is not None and abs(slope) < 1.0 and (per_session is None or abs(per_session) < 1.0))
+        if enough
+        else None,
     }
 
 

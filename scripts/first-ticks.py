@@ -51,13 +51,13 @@ def one(root: Path, duration_s: float, work: dict) -> dict:  # type: ignore[type
     if len(made) != 1:
         sys.exit(f"the session did not start (exit {done.returncode}): {done.stderr.strip()[-500:]}")
     (d,) = made
-    sig = signals_numpy(d, ["tick_s", "late_s", "ctrl_s"])
+    sig = signals_numpy(d, ["tick_s", "late_s", "ctrl_s", "overrun"])
     first = sig["late_s"][:100]
     return {
         "session": d.name,
         "tick0_ms": round(float(sig["tick_s"][0]) * 1e3, 3),
         "ctrl0_ms": round(float(sig["ctrl_s"][0]) * 1e3, 3),
-        "missed_100": int(np.sum(first > 0.5e-3)),
+        "missed_100": int(np.sum(sig["overrun"][:100])),  # the loop's own count: late by over half a period
         "late_max_100_ms": round(float(first.max()) * 1e3, 3),
         "stopped_by": read_summary(d).get("stopped_by"),
     }
