@@ -238,6 +238,20 @@ def fast_load(root: Path, work: dict[str, Any], startup_s: float = 120.0) -> Ite
                 proc.wait()
 
 
+def loop_brief(b: dict[str, Any]) -> dict[str, Any]:
+    """A :func:`bare_loop` result in brief, as the diagnostic scripts print it a line per loop:
+    missed deadlines, lateness p99 (µs, to 0.1) and max (µs), the hypervisor's steal meanwhile
+    (s, to 0.01) and the CPU wake-up latency request in force."""
+    ls, stolen = b["late_s"], b["steal_s"]
+    return {
+        "missed": b["missed"],
+        "late_p99_us": round(ls["p99"] * 1e6, 1),
+        "late_max_us": round(ls["max"] * 1e6),
+        "steal_s": None if stolen is None else round(stolen, 2),
+        "cpu_latency_us": b["cpu_latency_us"],
+    }
+
+
 def bare_loop_under_load(
     duration_s: float, root: Path, work: dict[str, Any], loop_args: tuple[Any, ...], startup_s: float = 120.0
 ) -> dict[str, Any]:

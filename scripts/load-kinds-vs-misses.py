@@ -31,10 +31,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from scipy.stats import spearmanr
 
-from exoapp.bench import bare_loop
+from exoapp.bench import bare_loop, loop_brief
 from exoapp.config import AppConfig
 
 TORCH = "import time, torch\ntorch.set_num_threads(1)\na, b = torch.randn(256, 256), torch.randn(256, 256)\n"
@@ -75,7 +76,7 @@ def loads(folder: str) -> dict[str, str | None]:
     }
 
 
-def one(rep: int, name: str, code: str | None, duration_s: float) -> dict[str, float]:
+def one(rep: int, name: str, code: str | None, duration_s: float) -> dict[str, Any]:
     lc = AppConfig().loop
     p = subprocess.Popen([sys.executable, "-c", code]) if code else None
     try:
@@ -90,16 +91,7 @@ def one(rep: int, name: str, code: str | None, duration_s: float) -> dict[str, f
     if p is not None and p.returncode not in (-9, None):
         sys.exit(f"the {name} load ended by itself (exit {p.returncode})")
     time.sleep(1.0)
-    ls, stolen = b["late_s"], b["steal_s"]
-    row = {
-        "rep": rep,
-        "load": name,
-        "missed": b["missed"],
-        "late_p99_us": round(ls["p99"] * 1e6, 1),
-        "late_max_us": round(ls["max"] * 1e6),
-        "steal_s": None if stolen is None else round(stolen, 2),
-        "cpu_latency_us": b["cpu_latency_us"],
-    }
+    row = {"rep": rep, "load": name, **loop_brief(b)}
     print(json.dumps(row), flush=True)
     return row
 

@@ -32,7 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from exoapp.bench import bare_loop, fast_load, workload
+from exoapp.bench import bare_loop, fast_load, loop_brief, workload
 from exoapp.config import AppConfig
 from exoapp.runtime.cpu import descendants
 
@@ -62,21 +62,7 @@ def one(rep: int, cond: str, pids: list[int], every: set[int], duration_s: float
             for p in pids:
                 os.kill(p, signal.SIGCONT)
         os.sched_setaffinity(0, every)
-    ls, stolen = b["late_s"], b["steal_s"]
-    print(
-        json.dumps(
-            {
-                "rep": rep,
-                "condition": cond,
-                "missed": b["missed"],
-                "late_p99_us": round(ls["p99"] * 1e6, 1),
-                "late_max_us": round(ls["max"] * 1e6),
-                "steal_s": None if stolen is None else round(stolen, 2),
-                "cpu_latency_us": b["cpu_latency_us"],
-            }
-        ),
-        flush=True,
-    )
+    print(json.dumps({"rep": rep, "condition": cond, **loop_brief(b)}), flush=True)
     return int(b["missed"])
 
 

@@ -207,6 +207,25 @@ def test_bare_loop_traces_its_misses_when_asked() -> None:
     assert len(tr["first"]) == min(tr["misses"], MissTrace.KEEP)
 
 
+def test_loop_brief_gives_a_bare_loops_figures_in_the_scripts_units() -> None:
+    from exoapp.bench import loop_brief
+
+    b = {
+        "missed": 3,
+        "late_s": {"p99": 12.34e-6, "max": 4.5678e-3},
+        "steal_s": 0.126,
+        "cpu_latency_us": 0,
+    }
+    assert loop_brief(b) == {
+        "missed": 3,
+        "late_p99_us": 12.3,
+        "late_max_us": 4568,
+        "steal_s": 0.13,
+        "cpu_latency_us": 0,
+    }
+    assert loop_brief({**b, "steal_s": None, "cpu_latency_us": None})["steal_s"] is None
+
+
 def test_bare_loop_holds_the_cpu_latency_request_it_is_given(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
