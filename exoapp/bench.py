@@ -58,24 +58,32 @@ def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
     }
 
 
+def stalls(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The missed deadlines (late by more than half a period) grouped into stalls: misses fewer
+    than ``gap_ticks`` apart belong to one. Returns the index of each stall's first missed tick and
+    the number of misses in it (both empty when nothing was missed)."""
+    idx = np.flatnonzero(np.asarray(late_s) > 0.5 * dt_s)
+    if idx.size == 0:
+        return idx, idx
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(idx) >= gap_ticks) + 1))
+    return idx[starts], np.diff(np.concatenate((starts, [idx.size])))
+
+
 def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[str, Any]:
-    """Group missed deadlines (late by more than half a period) into episodes: misses fewer than
-    ``gap_ticks`` apart belong to one stall. Returns the count, the ticks per episode and the
-    median time between episode starts.
+    """Group missed deadlines into episodes (:func:`stalls`). Returns the count, the ticks per
+    episode and the median time between episode starts.
 
     Why: one stall of a millisecond or two makes the tick it hits and the next one or two late
     (the schedule is absolute), so the miss count alone does not say how often the loop stalled;
     set beside the bare loop's, the spacing shows whether exoapp's stalls have a rhythm of their
     own (docs/runtime.md, "Missed deadlines").
     """
-    idx = np.flatnonzero(np.asarray(late_s) > 0.5 * dt_s)
-    if idx.size == 0:
+    first, sizes = stalls(late_s, dt_s, gap_ticks)
+    if first.size == 0:
         return {"episodes": 0, "misses_per_episode_max": 0, "median_spacing_s": None}
-    starts = np.concatenate(([0], np.flatnonzero(np.diff(idx) >= gap_ticks) + 1))
-    sizes = np.diff(np.concatenate((starts, [idx.size])))
-    spacing = np.diff(idx[starts]) * dt_s
+    spacing = np.diff(first) * dt_s
     return {
-        "episodes": int(starts.size),
+        "episodes": int(first.size),
         "misses_per_episode_max": int(sizes.max()),
         "median_spacing_s": float(np.median(spacing)) if spacing.size else None,
     }

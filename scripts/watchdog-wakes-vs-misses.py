@@ -30,7 +30,7 @@ import numpy as np
 
 import exoapp.detect.process as dp
 import exoapp.runtime.loop as lp
-from exoapp.bench import workload
+from exoapp.bench import stalls, workload
 from exoapp.runtime.clock import machine_steal_s
 from exoapp.runtime.session import RunOptions, run_session
 from exoapp.sessions.readers import read_summary, signals_numpy
@@ -82,19 +82,19 @@ def main() -> None:
             s1 = machine_steal_s()
             sig = signals_numpy(path, ["tick", "late_s"])
             tick, late = sig["tick"].astype(int), sig["late_s"]
-            miss = tick[late > 5e-4]
-            first = miss[np.r_[True, np.diff(miss) >= 3]] if miss.size else miss
+            missed = int(np.sum(late > 5e-4))
+            first = tick[stalls(late, 1e-3)[0]]
             wk = np.asarray(wakes) - starts[0]  # seconds after the first tick's deadline
             dl = first * 1e-3
             i = np.searchsorted(wk, dl) - 1
             since = np.where(i >= 0, dl - wk[np.clip(i, 0, None)], np.inf)
             near = int(np.sum(since < 3e-3))
-            total[0] += int(miss.size)
+            total[0] += missed
             total[1] += int(first.size)
             total[2] += near
             steal = f"{s1 - s0:.2f} s" if s0 is not None and s1 is not None else "unknown"
             print(
-                f"session {r}: missed {miss.size}, stalls {first.size}, of them within 3 ms after a "
+                f"session {r}: missed {missed}, stalls {first.size}, of them within 3 ms after a "
                 f"watchdog wake-up {near} (chance {0.03 * first.size:.1f}); {len(wakes)} wake-ups; "
                 f"steal {steal}{'; each wake-up written to a file' if to_file else ''}; "
                 f"stopped by {read_summary(path).get('stopped_by')}",
