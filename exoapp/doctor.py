@@ -210,6 +210,17 @@ def _boot_log() -> str | None:
     return out.stdout if out.returncode == 0 else None
 
 
+def preemption_fix(version: str) -> str:
+    """What to do about a kernel that does not preempt kernel code (``uname -v``: ``version``)."""
+    fix = (
+        "for sessions with patients, boot with preempt=full (a PREEMPT_DYNAMIC kernel) "
+        "or run a PREEMPT_RT kernel (docs/runtime.md)"
+    )
+    if "PREEMPT_DYNAMIC" in version:  # switchable until the next boot, where debugfs allows it
+        fix += "; this kernel can also switch now, as root: echo full > /sys/kernel/debug/sched/preempt"
+    return fix
+
+
 def _preemption() -> Check:
     version = os.uname().version
     model = preempt_model(
@@ -218,10 +229,7 @@ def _preemption() -> Check:
         debugfs=_read("/sys/kernel/debug/sched/preempt"),
         log=None if "PREEMPT_DYNAMIC" not in version else _boot_log(),
     )
-    fix = (
-        "for sessions with patients, boot with preempt=full (a PREEMPT_DYNAMIC kernel) "
-        "or run a PREEMPT_RT kernel (docs/runtime.md)"
-    )
+    fix = preemption_fix(version)
     if model is None:
         return Check("kernel preemption", WARN, f"PREEMPT_DYNAMIC, model not readable ({version})", fix)
     if PREEMPTS_KERNEL.get(model, False):

@@ -9,7 +9,17 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from exoapp.cli import app
-from exoapp.doctor import FAIL, OK, PREEMPTS_KERNEL, WARN, page_reporting, preempt_model, run, timing_verdict
+from exoapp.doctor import (
+    FAIL,
+    OK,
+    PREEMPTS_KERNEL,
+    WARN,
+    page_reporting,
+    preempt_model,
+    preemption_fix,
+    run,
+    timing_verdict,
+)
 from exoapp.runtime.clock import steal_share
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,6 +56,13 @@ def test_the_preemption_model_is_read_from_what_the_kernel_says() -> None:
     # the debugfs choice wins over the boot log (the model can be changed after boot)
     assert preempt_model(dyn, debugfs="none (voluntary) full", log="Dynamic Preempt: full") == "voluntary"
     assert not PREEMPTS_KERNEL["none"] and PREEMPTS_KERNEL["full"] and PREEMPTS_KERNEL["rt"]
+
+
+def test_a_dynamic_kernel_is_told_how_to_switch_without_a_reboot() -> None:
+    switch = "echo full > /sys/kernel/debug/sched/preempt"
+    assert switch in preemption_fix("#1 SMP PREEMPT_DYNAMIC Thu Jan 1")
+    assert switch not in preemption_fix("#1 SMP Thu Jan 1")  # built without it: only a reboot helps
+    assert "preempt=full" in preemption_fix("#1 SMP Thu Jan 1")
 
 
 def test_the_hypervisors_share_is_steal_over_all_cpu_time() -> None:
