@@ -148,6 +148,8 @@ def run(
     s = read_summary(path)
     typer.echo(f"session: {path}")
     typer.echo("  " + summary_line(s))
+    if note := timing_note(s):
+        typer.echo("  " + note)
     if s.get("cpu_share"):
         from exoapp.runtime.cpu import describe
 
@@ -162,6 +164,24 @@ def run(
                 typer.echo(f"  warning: {ev['message']}")
     typer.echo(f"  view it: exoapp view {path}")
     typer.echo(f"  report:  exoapp report {path}")
+
+
+def timing_note(s: dict[str, Any]) -> str | None:
+    """For a realtime session that missed deadlines, what the machine did meanwhile: the share of its
+    CPU time the hypervisor took, and how long the control thread waited for a CPU. Either can
+    stall the loop, and the engineer should know which before blaming the code."""
+    missed = (s.get("loop") or {}).get("missed") or 0
+    if s.get("clock") != "realtime" or missed == 0:
+        return None
+    from exoapp.runtime.clock import steal_share
+
+    seen = []
+    if (share := steal_share(s.get("machine_steal_s"), s.get("wall_s") or 0.0)) is not None:
+        seen.append(f"the hypervisor took {share:.2%} of this machine's CPU time")
+    if (wait_s := s.get("control_run_delay_s")) is not None:
+        seen.append(f"the control thread waited {wait_s * 1e3:.1f} ms in all for a CPU")
+    meanwhile = f" (meanwhile {' and '.join(seen)})" if seen else ""
+    return f"missed {missed} deadlines{meanwhile}: `exoapp doctor` says what bounds this machine's timing"
 
 
 def _fmt(x: Any, scale: float = 1.0, spec: str = ".2f") -> str:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.cli import app
+from exoapp.cli import app, timing_note
 from exoapp.reliability import no_overrun_stop_config
 from exoapp.runtime.clock import MissTrace, machine_steal_s
 from exoapp.sessions import readers
@@ -316,6 +316,8 @@ def test_realtime_summary_says_how_long_the_control_thread_waited_for_a_cpu(
     assert summary["control_run_delay_s"] is not None and 0.0 <= summary["control_run_delay_s"] < 1.5
     if machine_steal_s() is not None:  # the hypervisor's share over the run, all CPUs
         assert 0.0 <= summary["machine_steal_s"] <= 3.0 * (os.cpu_count() or 1)
+    missed = summary["loop"]["missed"]
+    assert (f"missed {missed} deadlines" in res.output) == (missed > 0), res.output
     if not traced:
         assert summary["miss_trace"] is None
         return
@@ -323,3 +325,21 @@ def test_realtime_summary_says_how_long_the_control_thread_waited_for_a_cpu(
     assert tr["misses"] == summary["loop"]["missed"]
     assert len(tr["first"]) == min(tr["misses"], MissTrace.KEEP)
     assert all(m["late_s"] > 0.5e-3 and m["cpu_wait_s"] >= 0.0 for m in tr["first"])
+
+
+def test_a_realtime_session_that_missed_deadlines_says_what_the_machine_did() -> None:
+    s = {
+        "clock": "realtime",
+        "loop": {"missed": 12},
+        "machine_steal_s": 0.2,
+        "wall_s": 10.0,
+        "control_run_delay_s": 0.0031,
+    }
+    note = timing_note(s)
+    assert note is not None and note.startswith("missed 12 deadlines")
+    assert f"{0.2 / (10.0 * (os.cpu_count() or 1)):.2%} of this machine's CPU time" in note
+    assert "waited 3.1 ms in all for a CPU" in note and "exoapp doctor" in note
+    assert timing_note({**s, "loop": {"missed": 0}}) is None
+    assert timing_note({**s, "clock": "fast"}) is None  # simulated time has no deadlines to miss
+    bare = timing_note({"clock": "realtime", "loop": {"missed": 3}})  # an older summary: no figures
+    assert bare is not None and "meanwhile" not in bare
