@@ -186,6 +186,33 @@ def bare_loop(
 # figures then measure the host, not the code (the table says so; docs/bench.md).
 STEAL_SHARE_P99 = 0.01
 
+# A host taking more than this share of the idle machine's CPU time in the seconds before the bench
+# is busy enough to be in every loop's missed deadlines: runs AA-AC (docs/bench.md) lost 0.08-0.13 %
+# during each loop and their idle bare loops missed 23-56 deadlines a minute; run AD's bare loop
+# before exoapp's lost 0.63 % and missed 294, while the one after it lost 0.10 % and missed 25.
+HOST_BUSY_SHARE = 0.0025
+
+
+def host_now(seconds: float = 5.0) -> dict[str, float | None]:
+    """The hypervisor's steal over ``seconds`` of an idle wait, and its share of the machine's CPU
+    time (:func:`~exoapp.runtime.clock.steal_share`): how busy the host is right now."""
+    s0 = machine_steal_s()
+    time.sleep(seconds)
+    s1 = machine_steal_s()
+    steal = None if s0 is None or s1 is None else s1 - s0
+    return {"seconds": seconds, "steal_s": steal, "steal_share": steal_share(steal, seconds)}
+
+
+def host_busy_warning(host: dict[str, Any] | None) -> str | None:
+    """The bench's warning when :func:`host_now` found the host busy before it began, else None."""
+    if host is None or (share := host.get("steal_share")) is None or share <= HOST_BUSY_SHARE:
+        return None
+    return (
+        f"warning: before the bench began, the hypervisor took {share:.2%} of this machine's CPU time "
+        f"in {host['seconds']:.0f} s of waiting (a quiet host: under {HOST_BUSY_SHARE:.2%}); "
+        "the loops' missed deadlines will measure the host: rerun when it is quiet"
+    )
+
 
 def bare_best(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
     """What the machine gave an idle loop at best around exoapp's loop: the lower lateness p99 and
@@ -562,6 +589,9 @@ def run_bench(
     others = set(other_sessions())
     if others:
         say(f"warning: another exoapp session is running (process {', '.join(map(str, sorted(others)))})")
+    out["host_before"] = host_now()
+    if busy := host_busy_warning(out["host_before"]):
+        say(busy)
     with tempfile.TemporaryDirectory(prefix="exoapp-bench-") as d:
         root = Path(d)
         say(f"bare loop, {duration_s:.0f} s")
@@ -761,6 +791,8 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         pids = ", ".join(map(str, r["other_sessions"]))
         lines.append(f"warning: other exoapp sessions ran on this machine meanwhile (process {pids}):")
         lines.append("  every figure below includes their load")
+    if busy := host_busy_warning(r.get("host_before")):
+        lines.append(busy)
     lines.append("")
     lo, bare = r["loop"]["exoapp"], r["loop"]["bare"]
 

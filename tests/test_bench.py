@@ -20,7 +20,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.bench import bare_best, measured_alone, miss_episodes, table
+from exoapp.bench import (
+    HOST_BUSY_SHARE,
+    bare_best,
+    host_busy_warning,
+    host_now,
+    measured_alone,
+    miss_episodes,
+    table,
+)
 from exoapp.cli import app
 from exoapp.config import NO_OVERRUN_STOP
 from exoapp.runtime.clock import (
@@ -177,6 +185,11 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert ("every figure below includes their load" in text) == bool(r["other_sessions"])
     crowded = table({**r, "other_sessions": [4242]}, None).splitlines()
     assert "(process 4242)" in crowded[1] and "includes their load" in crowded[2]
+    # the host's steal in the seconds before the bench: in the JSON, and a warning when it was busy
+    assert r["host_before"]["seconds"] > 0
+    assert ("rerun when it is quiet" in text) == ((r["host_before"]["steal_share"] or 0.0) > HOST_BUSY_SHARE)
+    busy = table({**r, "host_before": {"seconds": 5.0, "steal_s": 0.1, "steal_share": 0.01}}, None)
+    assert "took 1.00% of this machine's CPU time in 5 s of waiting" in busy.splitlines()[1]
     early = {**ex, "stopped_by": "the planner stopped", "ticks": 900}
     stopped = {**r, "loop": {**r["loop"], "exoapp": early}}
     assert "stopped safely on its own (the planner stopped) after 900 ticks" in table(stopped, None)
@@ -194,6 +207,20 @@ def test_the_targets_take_each_figure_from_the_quieter_bare_loop() -> None:
     best = bare_best(loop(1.4e-3, 1893), loop(3e-6, 0))  # the first loop in a minute of steal
     assert best == {"late_p99_s": 3e-6, "late_p99_from": "after", "missed": 0, "missed_from": "after"}
     assert bare_best(loop(4e-6, 1), loop(4e-6, 1))["missed_from"] == "before"  # a tie: the first
+
+
+def test_the_host_is_looked_at_before_the_bench_begins() -> None:
+    got = host_now(0.2)
+    assert got["seconds"] == 0.2
+    if got["steal_s"] is not None:  # a virtual machine: its steal over the wait, all CPUs
+        assert 0.0 <= got["steal_s"] <= 0.2 * (os.cpu_count() or 1) + 0.02
+        assert got["steal_share"] == steal_share(got["steal_s"], 0.2)
+    quiet = {"seconds": 5.0, "steal_s": 0.0, "steal_share": 0.0}
+    assert host_busy_warning(quiet) is None and host_busy_warning(None) is None
+    assert host_busy_warning({**quiet, "steal_share": None}) is None  # not a VM, or no steal column
+    assert host_busy_warning({**quiet, "steal_share": HOST_BUSY_SHARE}) is None
+    warned = host_busy_warning({**quiet, "steal_s": 0.07, "steal_share": 0.007})
+    assert warned is not None and "0.70%" in warned and "under 0.25%" in warned
 
 
 def test_bare_loop_traces_its_misses_when_asked() -> None:
