@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -321,6 +322,10 @@ def test_damaged_sessions_are_listed_incomplete(tmp_path: Path) -> None:
     assert c.tracking_rmse_deg is not None and len(c.tracking_rmse_deg) == 5
     assert "incomplete" in a.line() and "did not close" in a.line()
     assert "late p99" in c.line() and json.dumps([i.as_dict() for i in infos])
+    rt = dataclasses.replace(c, clock="realtime", missed=7)  # a realtime session says its misses
+    assert "realtime, late p99" in rt.line() and "missed 7" in rt.line()
+    fast = dataclasses.replace(c, clock="fast", missed=0)  # simulated time: no lateness to show
+    assert "  fast  RMSE" in fast.line() and "late p99" not in fast.line()
     for damaged in (killed.path, corrupt.path):
         with pytest.raises(SessionError, match=r"summary\.json"):
             readers.read_summary(damaged)

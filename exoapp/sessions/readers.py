@@ -352,6 +352,8 @@ class SessionInfo:
     duration_s: float | None = None
     ticks: int | None = None
     late_p99_s: float | None = None
+    missed: int | None = None  # deadlines missed (realtime sessions; a --fast one has none to miss)
+    clock: str = "?"  # "realtime" or "fast", as the summary says
     tracking_rmse_deg: tuple[float | None, ...] | None = None
     problem: str = ""
     found: tuple[str, ...] = field(default_factory=tuple)
@@ -376,7 +378,10 @@ class SessionInfo:
         if self.status in ("incomplete", "damaged", "running"):
             return f"{text}  ({self.problem})"
         rmse = ", ".join(fmt(x, ".2f") for x in self.tracking_rmse_deg or ())
-        return f"{text}  late p99 {fmt(self.late_p99_s, '.0f', 1e6)} us  RMSE [{rmse}] deg"
+        timing = "fast" if self.clock == "fast" else f"late p99 {fmt(self.late_p99_s, '.0f', 1e6)} us"
+        if self.clock == "realtime":
+            timing = f"realtime, {timing}, missed {'?' if self.missed is None else self.missed}"
+        return f"{text}  {timing}  RMSE [{rmse}] deg"
 
 
 def _looks_like_session(path: Path) -> bool:
@@ -418,6 +423,8 @@ def session_info(session_dir: Path, *, check_parts: bool = True) -> SessionInfo:
             duration_s=_num(s.get("duration_s")),
             ticks=_int(s.get("ticks")),
             late_p99_s=_num(loop.get("late_p99_s")),
+            missed=_int(loop.get("missed")),
+            clock=str(s.get("clock", "?")),
             tracking_rmse_deg=tuple(_num(x) for x in rmse) if isinstance(rmse, list) else None,
             problem=why,
             found=found,
