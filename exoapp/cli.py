@@ -148,8 +148,9 @@ def run(
     s = read_summary(path)
     typer.echo(f"session: {path}")
     typer.echo("  " + summary_line(s))
-    if note := timing_note(s):
-        typer.echo("  " + note)
+    for note in (ending_note(s), timing_note(s)):
+        if note:
+            typer.echo("  " + note)
     if s.get("cpu_share"):
         from exoapp.runtime.cpu import describe
 
@@ -164,6 +165,17 @@ def run(
                 typer.echo(f"  warning: {ev['message']}")
     typer.echo(f"  view it: exoapp view {path}")
     typer.echo(f"  report:  exoapp report {path}")
+
+
+def ending_note(s: dict[str, Any]) -> str | None:
+    """Why a session ended before its planned end (a safety stop, an operator's), or None when it
+    ran to its end. The summary line's tick count alone does not say that it was cut short."""
+    by = s.get("stopped_by")
+    if not by or by == "end of session":
+        return None
+    planned = s.get("planned_duration_s")
+    of = f" of {_fmt(planned)} s" if planned is not None else ""
+    return f"ended early, after {_fmt(s.get('duration_s'))} s{of}: {by}"
 
 
 def timing_note(s: dict[str, Any]) -> str | None:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.cli import app, timing_note
+from exoapp.cli import app, ending_note, timing_note
 from exoapp.reliability import no_overrun_stop_config
 from exoapp.runtime.clock import MissTrace, machine_steal_s
 from exoapp.sessions import readers
@@ -343,3 +343,14 @@ def test_a_realtime_session_that_missed_deadlines_says_what_the_machine_did() ->
     assert timing_note({**s, "clock": "fast"}) is None  # simulated time has no deadlines to miss
     bare = timing_note({"clock": "realtime", "loop": {"missed": 3}})  # an older summary: no figures
     assert bare is not None and "meanwhile" not in bare
+
+
+def test_a_session_cut_short_says_why_it_ended() -> None:
+    s = {
+        "stopped_by": "control task missed 20 deadlines in a row",
+        "duration_s": 1.25,
+        "planned_duration_s": 5.0,
+    }
+    assert ending_note(s) == "ended early, after 1.25 s of 5.00 s: control task missed 20 deadlines in a row"
+    assert ending_note({**s, "stopped_by": "end of session"}) is None  # it ran to its planned end
+    assert ending_note({"duration_s": 1.0}) is None  # an older summary without the field
