@@ -157,14 +157,27 @@ def run(
         typer.echo("  " + describe(s["cpu_share"]))
     if s.get("safety_events"):
         typer.echo(f"  safety events: {len(s['safety_events'])} (see events.jsonl)")
-    if (s.get("events_by_kind") or {}).get("detector.untrained_mode"):
+    if set(s.get("events_by_kind") or {}) & WARNING_EVENTS:
         from exoapp.sessions.readers import read_events
 
         for ev in read_events(path):
-            if ev["kind"] == "detector.untrained_mode":
-                typer.echo(f"  warning: {ev['message']}")
+            if ev["kind"] in WARNING_EVENTS:
+                hint = f" ({ev['hint']})" if ev.get("hint") else ""
+                typer.echo(f"  warning: {ev['message']}{hint}")
     typer.echo(f"  view it: exoapp view {path}")
     typer.echo(f"  report:  exoapp report {path}")
+
+
+# Events that mean the session did not run as configured, or on what it was not meant for: the run
+# command repeats them under its summary, since few read events.jsonl after every session.
+WARNING_EVENTS = frozenset(
+    {
+        "detector.untrained_mode",  # the detector scored a mode it was not trained on
+        "loop.priority_unavailable",  # a realtime control thread without SCHED_FIFO
+        "loop.cpu_latency_unavailable",  # idle CPUs may halt: later wake-ups
+        "loop.worker_slow_start",  # the loop ticked before a worker thread's first call
+    }
+)
 
 
 def ending_note(s: dict[str, Any]) -> str | None:

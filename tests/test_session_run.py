@@ -15,6 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from exoapp.cli import app, ending_note, timing_note
+from exoapp.config import AppConfig
 from exoapp.reliability import no_overrun_stop_config
 from exoapp.runtime.clock import MissTrace, machine_steal_s
 from exoapp.sessions import readers
@@ -354,3 +355,28 @@ def test_a_session_cut_short_says_why_it_ended() -> None:
     assert ending_note(s) == "ended early, after 1.25 s of 5.00 s: control task missed 20 deadlines in a row"
     assert ending_note({**s, "stopped_by": "end of session"}) is None  # it ran to its planned end
     assert ending_note({"duration_s": 1.0}) is None  # an older summary without the field
+
+
+def test_a_realtime_session_without_real_time_priority_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def refused(*args: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refused)  # an unprivileged user's machine
+    args = [
+        "run",
+        "--mode",
+        "hold",
+        "--duration",
+        "0.3",
+        "--realtime",
+        "--quiet",
+        "--sessions",
+        str(tmp_path),
+    ]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    (line,) = [x for x in res.output.splitlines() if "warning:" in x]
+    prio = AppConfig().loop.rt_priority
+    assert f"SCHED_FIFO {prio} refused" in line and "CAP_SYS_NICE" in line  # the message and its hint
