@@ -89,11 +89,19 @@ def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[s
     }
 
 
+# The stalls a loop's JSON lists one by one (its first tick and misses), enough for a rhythm in a
+# minute of a noisy host and a few kB at most (scripts/stall-rhythm.py reads them back).
+STALLS_KEPT = 2000
+
+
 def _miss_figures(late_s: np.ndarray, dt_s: float) -> dict[str, Any]:
-    """The stalls of :func:`miss_episodes` and the lateness summed over the missed ticks."""
+    """The stalls of :func:`miss_episodes`, the first :data:`STALLS_KEPT` of them one by one, and
+    the lateness summed over the missed ticks."""
     late_s = np.asarray(late_s)
+    first, sizes = stalls(late_s, dt_s)
     return {
         "miss_episodes": miss_episodes(late_s, dt_s),
+        "stalls": {"first_tick": first[:STALLS_KEPT].tolist(), "misses": sizes[:STALLS_KEPT].tolist()},
         "missed_late_s": float(late_s[late_s > 0.5 * dt_s].sum()),
     }
 

@@ -101,6 +101,9 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
         assert all(_number(lo["late_s"][k]) for k in ("p50", "p99", "p99_9", "max")), lo
         assert isinstance(lo["missed"], int) and lo["miss_episodes"]["episodes"] <= lo["missed"]
         assert lo["missed_late_s"] >= 0.5e-3 * lo["missed"]
+        st = lo["stalls"]  # one by one: as many as the episodes, their misses adding up to all
+        assert len(st["first_tick"]) == len(st["misses"]) == lo["miss_episodes"]["episodes"]
+        assert sum(st["misses"]) == lo["missed"] and st["first_tick"] == sorted(st["first_tick"])
         assert lo["run_delay_s"] is None or lo["run_delay_s"] >= 0.0
         if STEAL_REPORTED:  # the hypervisor's share over the loop (/proc/stat), on Linux
             # at most the loop's 2 s on every CPU, with room for the 10 ms resolution
