@@ -35,7 +35,7 @@ from exoapp.bench import workload
 from exoapp.sessions.readers import read_summary, signals_numpy
 
 
-def one(root: Path, duration_s: float, work: dict) -> dict:  # type: ignore[type-arg]
+def one(root: Path, duration_s: float, work: dict) -> dict:
     import tomli_w
 
     cfg = root / "work.toml"

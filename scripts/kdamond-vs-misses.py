@@ -39,7 +39,7 @@ def kdamonds() -> list[int]:
     return pids
 
 
-def sample(pids: list[int], duration_s: float, out: mp.Queue) -> None:  # type: ignore[type-arg]
+def sample(pids: list[int], duration_s: float, out: mp.Queue) -> None:
     os.sched_setaffinity(0, {1})
     prev: dict[int, int] = {}
     runs: list[tuple[float, float, int]] = []  # (when seen, run time s, cpu)
@@ -60,7 +60,7 @@ def main(duration_s: float) -> dict[str, object]:
     if not pids:
         raise SystemExit("no kdamond thread on this machine: DAMON is not running")
     loop = AppConfig().loop
-    q: mp.Queue = mp.Queue()  # type: ignore[type-arg]
+    q: mp.Queue = mp.Queue()
     sampler = mp.Process(target=sample, args=(pids, duration_s + 1.0, q))
     sampler.start()
     time.sleep(0.5)

@@ -28,7 +28,8 @@ def main(out: str, other: str | None) -> None:
     qp = Refiner(AppConfig(), start, log_event=lambda *a, **k: None, q_min=LO, q_max=HI).qp  # the mode's QP
     rng = np.random.default_rng(0)
     q, v = start.copy(), np.zeros(5)
-    plans, status = [], Counter()
+    plans: list[np.ndarray] = []
+    status: Counter[str] = Counter()
     for k in range(400):
         target = start + np.radians(20.0) * np.sin(0.01 * k + np.arange(5))
         g = rng.normal(0.0, 0.05, 5) if k % 3 == 0 else None
