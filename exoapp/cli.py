@@ -214,12 +214,18 @@ def _fmt(x: Any, scale: float = 1.0, spec: str = ".2f") -> str:
 
 
 def summary_line(s: dict[str, Any]) -> str:
-    """The key figures of a summary.json in one line (missing figures read n/a)."""
+    """The key figures of a summary.json in one line (missing figures read n/a): the loop's
+    lateness for a realtime session; for a --fast one, which has no deadlines in simulated time,
+    how much faster than real time it ran."""
     loop = s.get("loop") or {}
     rmse = s.get("tracking_rmse_deg") or []
+    if s.get("clock") == "fast":
+        timing = f"fast, {_fmt(s.get('realtime_factor'), spec='.1f')}x real time"
+    else:
+        late = _fmt(loop.get("late_p99_s"), 1e6, ".0f")
+        timing = f"lateness p99 {late} us, missed {loop.get('missed')}"
     return (
-        f"{s.get('ticks')} ticks, {_fmt(s.get('duration_s'))} s; lateness p99 "
-        f"{_fmt(loop.get('late_p99_s'), 1e6, '.0f')} us, missed {loop.get('missed')}; "
+        f"{s.get('ticks')} ticks, {_fmt(s.get('duration_s'))} s; {timing}; "
         f"tracking RMSE (deg) {', '.join(_fmt(x) for x in rmse) or 'n/a'}"
     )
 

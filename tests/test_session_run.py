@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exoapp.cli import app, ending_note, timing_note
+from exoapp.cli import app, ending_note, summary_line, timing_note
 from exoapp.config import AppConfig
 from exoapp.reliability import no_overrun_stop_config
 from exoapp.runtime.clock import MissTrace, machine_steal_s
@@ -380,3 +380,17 @@ def test_a_realtime_session_without_real_time_priority_says_so(
     (line,) = [x for x in res.output.splitlines() if "warning:" in x]
     prio = AppConfig().loop.rt_priority
     assert f"SCHED_FIFO {prio} refused" in line and "CAP_SYS_NICE" in line  # the message and its hint
+
+
+def test_the_summary_line_gives_a_fast_session_its_speed_and_a_realtime_one_its_lateness() -> None:
+    s = {
+        "ticks": 1000,
+        "duration_s": 1.0,
+        "loop": {"late_p99_s": 2.5e-5, "missed": 3},
+        "realtime_factor": 12.34,
+    }
+    fast = summary_line({**s, "clock": "fast"})
+    assert "fast, 12.3x real time" in fast and "lateness" not in fast  # simulated time: no deadlines
+    realtime = summary_line({**s, "clock": "realtime"})
+    assert "lateness p99 25 us, missed 3" in realtime and "real time;" not in realtime
+    assert "n/a" in summary_line({"clock": "fast"})  # figures missing from an older summary
