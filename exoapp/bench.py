@@ -78,7 +78,11 @@ def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[s
     set beside the bare loop's, the spacing shows whether exoapp's stalls have a rhythm of their
     own (docs/runtime.md, "Missed deadlines").
     """
-    first, sizes = stalls(late_s, dt_s, gap_ticks)
+    return _episodes(*stalls(late_s, dt_s, gap_ticks), dt_s)
+
+
+def _episodes(first: np.ndarray, sizes: np.ndarray, dt_s: float) -> dict[str, Any]:
+    """:func:`miss_episodes` from the stalls :func:`stalls` found."""
     if first.size == 0:
         return {"episodes": 0, "misses_per_episode_max": 0, "median_spacing_s": None}
     spacing = np.diff(first) * dt_s
@@ -100,7 +104,7 @@ def _miss_figures(late_s: np.ndarray, dt_s: float) -> dict[str, Any]:
     late_s = np.asarray(late_s)
     first, sizes = stalls(late_s, dt_s)
     return {
-        "miss_episodes": miss_episodes(late_s, dt_s),
+        "miss_episodes": _episodes(first, sizes, dt_s),
         "stalls": {"first_tick": first[:STALLS_KEPT].tolist(), "misses": sizes[:STALLS_KEPT].tolist()},
         "missed_late_s": float(late_s[late_s > 0.5 * dt_s].sum()),
     }

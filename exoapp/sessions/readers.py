@@ -378,9 +378,9 @@ class SessionInfo:
         if self.status in ("incomplete", "damaged", "running"):
             return f"{text}  ({self.problem})"
         rmse = ", ".join(fmt(x, ".2f") for x in self.tracking_rmse_deg or ())
-        timing = "fast" if self.clock == "fast" else f"late p99 {fmt(self.late_p99_s, '.0f', 1e6)} us"
-        if self.clock == "realtime":
-            timing = f"realtime, {timing}, missed {'?' if self.missed is None else self.missed}"
+        late = f"late p99 {fmt(self.late_p99_s, '.0f', 1e6)} us"
+        missed = "?" if self.missed is None else str(self.missed)
+        timing = {"fast": "fast", "realtime": f"realtime, {late}, missed {missed}"}.get(self.clock, late)
         return f"{text}  {timing}  RMSE [{rmse}] deg"
 
 
