@@ -58,15 +58,42 @@ def _pct(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
     }
 
 
+def _stall_groups(
+    late_s: np.ndarray, dt_s: float, gap_ticks: int = 3
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The missed ticks (late by more than half a period), where each stall starts among them, and
+    each stall's misses (all empty when nothing was missed)."""
+    idx = np.flatnonzero(np.asarray(late_s) > 0.5 * dt_s)
+    if idx.size == 0:
+        return idx, idx, idx
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(idx) >= gap_ticks) + 1))
+    return idx, starts, np.diff(np.concatenate((starts, [idx.size])))
+
+
 def stalls(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """The missed deadlines (late by more than half a period) grouped into stalls: misses fewer
     than ``gap_ticks`` apart belong to one. Returns the index of each stall's first missed tick and
     the number of misses in it (both empty when nothing was missed)."""
-    idx = np.flatnonzero(np.asarray(late_s) > 0.5 * dt_s)
-    if idx.size == 0:
-        return idx, idx
-    starts = np.concatenate(([0], np.flatnonzero(np.diff(idx) >= gap_ticks) + 1))
-    return idx[starts], np.diff(np.concatenate((starts, [idx.size])))
+    idx, starts, sizes = _stall_groups(late_s, dt_s, gap_ticks)
+    return idx[starts], sizes
+
+
+def held_deadlines(worst_s: np.ndarray, misses: np.ndarray, dt_s: float) -> int:
+    """The deadlines that passed while a loop was held, summed over its stalls: in a stall whose
+    worst tick woke ``w`` late, the ``ceil((w - dt/2) / dt)`` deadlines that any loop on the same
+    schedule misses, doing work or none (at most the stall's misses, for a stall the loop's end cut
+    short).
+
+    Why: on an absolute schedule, a loop catches up after a hold by running its late ticks back to
+    back. A loop with no work runs them at once, and misses exactly these; a loop whose ticks take
+    time stays late for more of them (a tick of 0.25 ms pays back 0.75 ms a period), so the same
+    hold of the host costs it more misses. The rest of a stall's misses are that catch-up, or a
+    second hold inside the stall (docs/runtime.md, "Missed deadlines").
+    """
+    if worst_s.size == 0:
+        return 0
+    passed = np.ceil(np.round((np.asarray(worst_s) - 0.5 * dt_s) / dt_s, 9)).astype(int)
+    return int(np.minimum(passed, misses).sum())
 
 
 def miss_episodes(late_s: np.ndarray, dt_s: float, gap_ticks: int = 3) -> dict[str, Any]:
@@ -93,20 +120,28 @@ def _episodes(first: np.ndarray, sizes: np.ndarray, dt_s: float) -> dict[str, An
     }
 
 
-# The stalls a loop's JSON lists one by one (its first tick and misses), enough for a rhythm in a
+# The stalls a loop's JSON lists one by one (first tick, misses, worst lateness), enough for a rhythm in a
 # minute of a noisy host and a few kB at most (scripts/stall-rhythm.py reads them back).
 STALLS_KEPT = 2000
 
 
 def _miss_figures(late_s: np.ndarray, dt_s: float) -> dict[str, Any]:
-    """The stalls of :func:`miss_episodes`, the first :data:`STALLS_KEPT` of them one by one, and
-    the lateness summed over the missed ticks."""
+    """The stalls of :func:`miss_episodes`, the first :data:`STALLS_KEPT` of them one by one (first
+    tick, misses, worst lateness), the lateness summed over the missed ticks, and the deadlines
+    that passed while the loop was held (:func:`held_deadlines`)."""
     late_s = np.asarray(late_s)
-    first, sizes = stalls(late_s, dt_s)
+    idx, starts, sizes = _stall_groups(late_s, dt_s)
+    first = idx[starts]
+    worst = np.maximum.reduceat(late_s[idx], starts) if idx.size else np.zeros(0)
     return {
         "miss_episodes": _episodes(first, sizes, dt_s),
-        "stalls": {"first_tick": first[:STALLS_KEPT].tolist(), "misses": sizes[:STALLS_KEPT].tolist()},
+        "stalls": {
+            "first_tick": first[:STALLS_KEPT].tolist(),
+            "misses": sizes[:STALLS_KEPT].tolist(),
+            "worst_late_s": worst[:STALLS_KEPT].tolist(),
+        },
         "missed_late_s": float(late_s[late_s > 0.5 * dt_s].sum()),
+        "held": held_deadlines(worst, sizes, dt_s),
     }
 
 
@@ -118,11 +153,14 @@ def bare_loop(
     rt_priority: int = 0,
     trace_cpu_wait: bool = False,
     cpu_latency_us: int = -1,
+    work_s: float = 0.0,
 ) -> dict[str, Any]:
     """The scheduler alone: a dedicated thread on absolute deadlines doing nothing else, at the
     same SCHED_FIFO priority as the control thread, holding the same CPU wake-up latency request
     (``cpu_latency_us``, -1 for none; with ``trace_cpu_wait``, the same per-miss trace as the
-    control loop's ``loop.trace_cpu_wait``)."""
+    control loop's ``loop.trace_cpu_wait``). With ``work_s``, each tick spins that long after it
+    wakes: a loop that works but shares nothing (scripts/work-vs-misses.py); the bench's bare loops
+    do no work."""
     clock = WallClock(spin_s)
     dt = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
@@ -154,9 +192,11 @@ def bare_loop(
                 if trace is not None:
                     trace.mark(d - clock.now())
                 clock.sleep_until(d)
-                late[k] = lk = clock.now() - d
+                late[k] = lk = (now := clock.now()) - d
                 if trace is not None and lk > half:
                     trace.miss(k, lk)
+                while work_s and clock.now() < now + work_s:
+                    pass
             rd1, steal1 = thread_run_delay_s(), machine_steal_s()
         got["steal_s"] = None if steal0 is None or steal1 is None else steal1 - steal0
         if trace is not None:
@@ -190,6 +230,7 @@ def bare_loop(
         # the request in force during the loop (None: none asked, or refused: see the error)
         "cpu_latency_us": hold.max_us if (hold := got["cpu_latency"]) is not None and hold.held else None,
         "cpu_latency_error": hold.error if hold is not None else None,
+        "work_s": work_s,
     }
 
 
@@ -879,6 +920,12 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             lines.append(
                 f"  {name}: waited {d['run_delay_s'] * 1e3:.1f} ms in all for a CPU; its missed ticks were "
                 f"{d.get('missed_late_s', 0.0) * 1e3:.1f} ms late in all"
+            )
+        if d.get("held") is not None and d["missed"]:
+            lines.append(
+                f"  {name}: {d['held']} of its {d['missed']} misses were deadlines that passed while it "
+                f"was held (each stall's worst tick); {d['missed'] - d['held']} were ticks still late as it "
+                "caught up on its work, or a second hold in the same stall"
             )
         tr = d.get("miss_trace")
         if tr:

@@ -22,7 +22,9 @@ from typer.testing import CliRunner
 
 from exoapp.bench import (
     HOST_BUSY_SHARE,
+    _miss_figures,
     bare_best,
+    held_deadlines,
     host_busy_warning,
     host_now,
     measured_alone,
@@ -104,6 +106,8 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
         st = lo["stalls"]  # one by one: as many as the episodes, their misses adding up to all
         assert len(st["first_tick"]) == len(st["misses"]) == lo["miss_episodes"]["episodes"]
         assert sum(st["misses"]) == lo["missed"] and st["first_tick"] == sorted(st["first_tick"])
+        assert len(st["worst_late_s"]) == len(st["misses"]) and all(w > 0.5e-3 for w in st["worst_late_s"])
+        assert len(st["misses"]) <= lo["held"] <= lo["missed"]  # each stall passed one deadline at least
         assert lo["run_delay_s"] is None or lo["run_delay_s"] >= 0.0
         if STEAL_REPORTED:  # the hypervisor's share over the loop (/proc/stat), on Linux
             # at most the loop's 2 s on every CPU, with room for the 10 ms resolution
@@ -224,6 +228,44 @@ def test_the_host_is_looked_at_before_the_bench_begins() -> None:
     assert host_busy_warning({**quiet, "steal_share": HOST_BUSY_SHARE}) is None
     warned = host_busy_warning({**quiet, "steal_s": 0.07, "steal_share": 0.007})
     assert warned is not None and "0.70%" in warned and "under 0.25%" in warned
+
+
+def _held_then_caught_up(n: int, hold_at: int, hold_s: float, work_s: float, dt: float = 1e-3) -> np.ndarray:
+    """The lateness of each tick of an absolute schedule whose loop is held ``hold_s`` at tick
+    ``hold_at`` and then runs its late ticks back to back, each taking ``work_s``."""
+    late, t = np.zeros(n), 0.0  # t: when the loop is free to start the next tick
+    for k in range(n):
+        wake = max(k * dt, t) + (hold_s if k == hold_at else 0.0)
+        late[k] = wake - k * dt
+        t = wake + work_s
+    return late
+
+
+def test_a_hold_costs_a_working_loop_more_misses_than_the_deadlines_it_passed() -> None:
+    # The same 6.7 ms hold: a loop with no work misses the 7 deadlines that passed (6.7, 5.7 ...
+    # 0.7 ms late); one whose ticks take 0.25 ms pays back 0.75 ms a period and misses 9.
+    idle = _miss_figures(_held_then_caught_up(100, 40, 6.7e-3, 0.0), 1e-3)
+    busy = _miss_figures(_held_then_caught_up(100, 40, 6.7e-3, 0.25e-3), 1e-3)
+    assert int(np.sum(_held_then_caught_up(100, 40, 6.7e-3, 0.0) > 0.5e-3)) == 7
+    assert idle["held"] == 7 and idle["stalls"]["misses"] == [7]
+    assert busy["held"] == 7 and busy["stalls"]["misses"] == [math.ceil((6.7 - 0.5) / 0.75)] == [9]
+    assert idle["stalls"]["worst_late_s"] == pytest.approx([6.7e-3]) == busy["stalls"]["worst_late_s"]
+    assert idle["stalls"]["first_tick"] == busy["stalls"]["first_tick"] == [40]
+    # a loop cut short in the middle of a stall passed no more deadlines than it ticked
+    assert held_deadlines(np.array([6.7e-3]), np.array([3]), 1e-3) == 3
+    assert held_deadlines(np.zeros(0), np.zeros(0, dtype=int), 1e-3) == 0
+    assert _miss_figures(np.zeros(50), 1e-3)["held"] == 0
+    # worst 1.5 periods late: the tick after it wakes exactly half a period late, not a miss
+    assert held_deadlines(np.array([1.5e-3]), np.array([5]), 1e-3) == 1
+
+
+def test_bare_loop_that_works_longer_than_its_period_misses_nearly_every_deadline() -> None:
+    from exoapp.bench import bare_loop
+
+    b = bare_loop(0.1, work_s=1.5e-3)  # each tick 0.5 ms later than the one before
+    assert b["work_s"] == 1.5e-3 and b["ticks"] == 100
+    assert b["missed"] >= 98 and b["late_s"]["max"] >= 45e-3
+    assert 0 < b["held"] <= b["missed"]
 
 
 def test_bare_loop_traces_its_misses_when_asked() -> None:
