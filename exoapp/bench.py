@@ -172,6 +172,7 @@ def bare_loop(
         "steal_s": None,
         "miss_trace": None,
         "cpu_latency": None,
+        "t0_s": None,
     }
     half = 0.5 * dt
 
@@ -186,7 +187,7 @@ def bare_loop(
         with hold_cpu_latency(cpu_latency_us) as hold:
             got["cpu_latency"] = hold
             rd0, steal0 = thread_run_delay_s(), machine_steal_s()
-            t0 = clock.now()
+            got["t0_s"] = t0 = clock.now()
             for k in range(n):
                 d = t0 + k * dt
                 if trace is not None:
@@ -231,6 +232,7 @@ def bare_loop(
         "cpu_latency_us": hold.max_us if (hold := got["cpu_latency"]) is not None and hold.held else None,
         "cpu_latency_error": hold.error if hold is not None else None,
         "work_s": work_s,
+        "t0_s": got["t0_s"],  # tick 0's deadline on the monotonic clock (time.perf_counter)
     }
 
 

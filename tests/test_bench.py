@@ -262,8 +262,10 @@ def test_a_hold_costs_a_working_loop_more_misses_than_the_deadlines_it_passed() 
 def test_bare_loop_that_works_longer_than_its_period_misses_nearly_every_deadline() -> None:
     from exoapp.bench import bare_loop
 
+    t = time.perf_counter()
     b = bare_loop(0.1, work_s=1.5e-3)  # each tick 0.5 ms later than the one before
     assert b["work_s"] == 1.5e-3 and b["ticks"] == 100
+    assert t < b["t0_s"] < time.perf_counter() - 0.1  # tick 0's deadline, on the loop's clock
     assert b["missed"] >= 98 and b["late_s"]["max"] >= 45e-3
     assert 0 < b["held"] <= b["missed"]
 
