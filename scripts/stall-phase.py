@@ -28,26 +28,25 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from exoapp.bench import bare_loop
 from exoapp.config import AppConfig
+from exoapp.runtime.clock import guest_halt_poll
 
 PERIOD_S = 0.1
 HOLD_MISSES = 3
-HALT_POLL = Path("/sys/module/haltpoll/parameters/guest_halt_poll_ns")
-SETTINGS = {"without": (-1, None), "with": (0, None), "haltpoll_1ms_without": (-1, 1_000_000)}
+# Each setting: the wake-up latency request (-1: none) and the guest's halt polling (ns; 0 as booted).
+SETTINGS = {"without": (-1, 0), "with": (0, 0), "haltpoll_1ms_without": (-1, 1_000_000)}
 
 
-def one(rep: int, setting: str, duration_s: float) -> dict[str, Any]:
+def one(rep: int, setting: str, duration_s: float, haltpoll: bool) -> dict[str, Any]:
     us, poll_ns = SETTINGS[setting]
-    if poll_ns is not None:
-        HALT_POLL.write_text(str(poll_ns))
     lc = AppConfig().loop
-    b = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us)
+    with guest_halt_poll(poll_ns if haltpoll else None):
+        b = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us)
     st, dt = b["stalls"], 1.0 / lc.rate_hz
     first, misses = np.asarray(st["first_tick"]), np.asarray(st["misses"])
     hold = misses >= HOLD_MISSES
@@ -78,19 +77,7 @@ def densest(phases_ms: list[float], width_ms: float = 10.0) -> int:
 
 def main(duration_s: float, reps: int, haltpoll: bool) -> None:
     settings = list(SETTINGS) if haltpoll else ["without", "with"]
-    before = HALT_POLL.read_text().strip() if haltpoll else None
-    try:
-        if before is not None:
-            HALT_POLL.write_text("0")  # the request alone, or nothing, in the first two loops
-        rows = []
-        for rep in range(reps):
-            for setting in settings:
-                rows.append(one(rep, setting, duration_s))
-                if before is not None:
-                    HALT_POLL.write_text("0")
-    finally:
-        if before is not None:
-            HALT_POLL.write_text(before)
+    rows = [one(rep, setting, duration_s, haltpoll) for rep in range(reps) for setting in settings]
     total = {}
     for setting in settings:
         mine = [r for r in rows if r["setting"] == setting]

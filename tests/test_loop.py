@@ -264,6 +264,24 @@ def test_the_kernel_takes_the_request_and_drops_it_with_the_file() -> None:
     assert in_force() == before
 
 
+def test_guest_halt_poll_is_put_back_as_found_however_the_block_ends(tmp_path: Path) -> None:
+    from exoapp.runtime.clock import guest_halt_poll
+
+    param = tmp_path / "guest_halt_poll_ns"
+    param.write_text("200000\n")
+    with guest_halt_poll(1_000_000, param) as before:
+        assert before == 200000 and param.read_text() == "1000000"
+    assert param.read_text() == "200000"
+    with pytest.raises(RuntimeError), guest_halt_poll(0, param):
+        assert param.read_text() == "0"
+        raise RuntimeError("a loop that failed")
+    assert param.read_text() == "200000"
+    with guest_halt_poll(None, param) as before:  # nothing asked: left alone
+        assert before is None and param.read_text() == "200000"
+    with guest_halt_poll(5, tmp_path / "no-haltpoll-driver") as before:
+        assert before is None and not (tmp_path / "no-haltpoll-driver").exists()
+
+
 def test_a_refused_cpu_latency_request_says_why_and_runs_the_block(tmp_path: Path) -> None:
     from exoapp.runtime.clock import hold_cpu_latency
 

@@ -164,6 +164,28 @@ def hold_cpu_latency(max_us: int | None, device: Path | None = None) -> Iterator
             os.close(fd)  # closing the file withdraws the request
 
 
+# The haltpoll idle driver's polling before halt, on a KVM guest (0 as this project's VM boots).
+GUEST_HALT_POLL = Path("/sys/module/haltpoll/parameters/guest_halt_poll_ns")
+
+
+@contextlib.contextmanager
+def guest_halt_poll(ns: int | None, param: Path = GUEST_HALT_POLL) -> Iterator[int | None]:
+    """While the block runs, let an idle CPU of a guest whose idle driver is haltpoll poll up to
+    ``ns`` before it halts, and put back the value found when the block ends, however it ends.
+    Yields the value found (None, and nothing changed, where the guest has no such driver). Not
+    used by sessions: a diagnostic of the scripts that compare it with the wake-up latency request
+    (docs/runtime.md, "CPU wake-up latency"). Writing needs root (OSError otherwise)."""
+    if ns is None or not param.exists():
+        yield None
+        return
+    before = int(param.read_text().strip())
+    param.write_text(str(ns))
+    try:
+        yield before
+    finally:
+        param.write_text(str(before))
+
+
 class MissTrace:
     """For each missed deadline: how long the thread waited for a CPU, and how many times it was
     put on a CPU, while it waited for that deadline (schedstat, read before each sleep and again
