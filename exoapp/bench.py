@@ -236,6 +236,33 @@ def bare_loop(
     }
 
 
+def control_bare_loop(
+    duration_s: float,
+    *,
+    cpu_latency_us: int | None = None,
+    spin_s: float | None = None,
+    trace_cpu_wait: bool = False,
+    work_s: float = 0.0,
+) -> dict[str, Any]:
+    """:func:`bare_loop` on the control thread's settings of the default config (``loop.*``: rate,
+    spin, switch interval, SCHED_FIFO priority and wake-up latency request), as ``exoapp doctor``
+    and the timing scripts run it; ``cpu_latency_us`` and ``spin_s`` replace the config's where
+    given."""
+    from exoapp.config import AppConfig
+
+    lc = AppConfig().loop
+    return bare_loop(
+        duration_s,
+        lc.rate_hz,
+        lc.spin_s if spin_s is None else spin_s,
+        lc.switch_interval_s,
+        lc.rt_priority,
+        trace_cpu_wait,
+        lc.cpu_latency_us if cpu_latency_us is None else cpu_latency_us,
+        work_s,
+    )
+
+
 # Above this share of the CPU time stolen during a loop (runtime.clock.steal_share), spread over the
 # CPUs, more of its ticks can fall in a stolen moment than the 1 % its p99 figures rest on: those
 # figures then measure the host, not the code (the table says so; docs/bench.md).

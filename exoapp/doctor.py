@@ -347,18 +347,11 @@ def _timing(duration_s: float = 2.0) -> Check:
     """Measured, not inferred: steal and preemption say what can stall the loop, this says whether
     it stalls now. Nothing else of this process runs meanwhile, so it is the best a session could
     do (another session running beside it is the check before this one)."""
-    from exoapp.bench import bare_loop
+    from exoapp.bench import control_bare_loop
     from exoapp.config import AppConfig
 
     loop = AppConfig().loop
-    bare = bare_loop(
-        duration_s,
-        loop.rate_hz,
-        loop.spin_s,
-        loop.switch_interval_s,
-        loop.rt_priority,
-        cpu_latency_us=loop.cpu_latency_us,
-    )
+    bare = control_bare_loop(duration_s)
     return timing_verdict(bare, loop.overrun_burst, duration_s, loop.rate_hz)
 
 

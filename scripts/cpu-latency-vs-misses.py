@@ -30,8 +30,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from exoapp.bench import bare_loop, fast_load, session_run, workload
-from exoapp.config import AppConfig, without_overrun_stop
+from exoapp.bench import control_bare_loop, fast_load, session_run, workload
+from exoapp.config import without_overrun_stop
 from exoapp.runtime.clock import guest_halt_poll
 
 POLL_NS = 1_000_000  # the third setting's polling before halt
@@ -62,8 +62,7 @@ def line(
 
 
 def one_bare(loop: str, rep: int, duration_s: float, us: int, poll_ns: int | None = None) -> None:
-    lc = AppConfig().loop
-    b = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us)
+    b = control_bare_loop(duration_s, cpu_latency_us=us)
     if us >= 0 and b["cpu_latency_us"] is None:
         sys.exit(f"the request was refused: {b['cpu_latency_error']}")
     ls = b["late_s"]

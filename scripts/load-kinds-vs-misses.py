@@ -35,8 +35,7 @@ from typing import Any
 
 from scipy.stats import spearmanr
 
-from exoapp.bench import bare_loop, loop_brief
-from exoapp.config import AppConfig
+from exoapp.bench import control_bare_loop, loop_brief
 
 TORCH = "import time, torch\ntorch.set_num_threads(1)\na, b = torch.randn(256, 256), torch.randn(256, 256)\n"
 DUTY = """
@@ -77,13 +76,10 @@ def loads(folder: str) -> dict[str, str | None]:
 
 
 def one(rep: int, name: str, code: str | None, duration_s: float) -> dict[str, Any]:
-    lc = AppConfig().loop
     p = subprocess.Popen([sys.executable, "-c", code]) if code else None
     try:
         time.sleep(1.0)
-        b = bare_loop(
-            duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, lc.cpu_latency_us
-        )
+        b = control_bare_loop(duration_s)
     finally:
         if p is not None:
             p.kill()

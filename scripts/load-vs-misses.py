@@ -32,7 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from exoapp.bench import bare_loop, fast_load, loop_brief, workload
+from exoapp.bench import control_bare_loop, fast_load, loop_brief, workload
 from exoapp.config import AppConfig
 from exoapp.runtime.cpu import descendants
 
@@ -54,9 +54,7 @@ def one(rep: int, cond: str, pids: list[int], every: set[int], duration_s: float
             os.kill(p, signal.SIGSTOP)
     time.sleep(0.5)
     try:
-        b = bare_loop(
-            duration_s, lc.rate_hz, spin, lc.switch_interval_s, lc.rt_priority, False, lc.cpu_latency_us
-        )
+        b = control_bare_loop(duration_s, spin_s=spin)
     finally:
         if cond == "stopped":
             for p in pids:

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from exoapp.bench import bare_loop
+from exoapp.bench import control_bare_loop
 from exoapp.config import AppConfig
 from exoapp.runtime.clock import guest_halt_poll
 
@@ -46,7 +46,7 @@ def one(rep: int, setting: str, duration_s: float, haltpoll: bool) -> dict[str, 
     us, poll_ns = SETTINGS[setting]
     lc = AppConfig().loop
     with guest_halt_poll(poll_ns if haltpoll else None):
-        b = bare_loop(duration_s, lc.rate_hz, lc.spin_s, lc.switch_interval_s, lc.rt_priority, False, us)
+        b = control_bare_loop(duration_s, cpu_latency_us=us)
     st, dt = b["stalls"], 1.0 / lc.rate_hz
     first, misses = np.asarray(st["first_tick"]), np.asarray(st["misses"])
     hold = misses >= HOLD_MISSES

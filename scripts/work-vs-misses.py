@@ -25,22 +25,11 @@ import json
 import sys
 from typing import Any
 
-from exoapp.bench import bare_loop, loop_brief
-from exoapp.config import AppConfig
+from exoapp.bench import control_bare_loop, loop_brief
 
 
 def one(rep: int, work_us: float, duration_s: float) -> dict[str, Any]:
-    lc = AppConfig().loop
-    b = bare_loop(
-        duration_s,
-        lc.rate_hz,
-        lc.spin_s,
-        lc.switch_interval_s,
-        lc.rt_priority,
-        False,
-        lc.cpu_latency_us,
-        work_us * 1e-6,
-    )
+    b = control_bare_loop(duration_s, work_s=work_us * 1e-6)
     row = {
         "rep": rep,
         "work_us": work_us,
