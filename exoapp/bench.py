@@ -26,7 +26,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -503,15 +503,50 @@ def component_costs(n: int = 20000) -> dict[str, Any]:
     }
 
 
-def _rss_bytes(pid: int) -> int:
+#: The parts of a process's resident set in /proc/PID/status; VmRSS is their sum.
+RSS_KINDS = {"RssAnon": "anon", "RssFile": "file", "RssShmem": "shmem"}
+
+
+def _rss_status(pid: int) -> dict[str, int]:
+    """VmRSS and its anonymous, file-backed and shared-memory parts, in bytes; {} once it has gone.
+
+    Heap growth shows in the anonymous part. The file part moves as pages of mapped libraries and
+    weights are touched or reclaimed, and the shared-memory part holds the ring, of a fixed size."""
+    out: dict[str, int] = {}
     try:
         with open(f"/proc/{pid}/status", encoding="ascii") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) * 1024
+                key = line.split(":", 1)[0]
+                if key == "VmRSS" or key in RSS_KINDS:
+                    out[key] = int(line.split()[1]) * 1024
     except OSError:
-        pass
-    return 0
+        return {}
+    return out
+
+
+def _comm(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/comm", encoding="ascii", errors="replace") as f:
+            return f.read().strip()
+    except OSError:
+        return "gone"
+
+
+def memory_sample(pid: int) -> tuple[int, dict[str, int]]:
+    """The RSS of a process and its children, and its parts by process and kind, in bytes.
+
+    The process itself is ``control``; each child goes by its name (``exo-recorder``), so the
+    parts say in which process, and in which kind of page, a session's memory grows."""
+    total = 0
+    parts: dict[str, int] = {}
+    for p in (pid, *_children(pid)):
+        st = _rss_status(p)
+        total += st.get("VmRSS", 0)
+        name = "control" if p == pid else _comm(p)
+        for kind, short in RSS_KINDS.items():
+            key = f"{name} {short}"
+            parts[key] = parts.get(key, 0) + st.get(kind, 0)
+    return total, parts
 
 
 def _children(pid: int) -> list[int]:
@@ -555,12 +590,13 @@ def session_run(
     root: Path,
     sample_memory: bool = False,
     work: dict[str, Any] | None = None,
-) -> tuple[dict[str, Any], list[tuple[float, int]]]:
-    """Run a session; return its summary and (t, RSS of this process + recorder) samples."""
+) -> tuple[dict[str, Any], list[tuple[float, int, dict[str, int]]]]:
+    """Run a session; return its summary and its memory samples: (t, RSS of this process and its
+    children, the parts of that RSS by process and kind; ``memory_sample``)."""
     from exoapp.runtime.session import RunOptions, run_session
     from exoapp.sessions.readers import read_summary
 
-    samples: list[tuple[float, int]] = []
+    samples: list[tuple[float, int, dict[str, int]]] = []
     done = threading.Event()
     # Every 0.5 s in the bench's 10-minute session; often enough that a short one (a --fast
     # session of a few seconds can end in one or two seconds of wall time) still gives a slope.
@@ -570,8 +606,8 @@ def session_run(
         t0 = time.monotonic()
         me = os.getpid()
         while not done.wait(every_s):
-            rss = _rss_bytes(me) + sum(_rss_bytes(c) for c in _children(me))
-            samples.append((time.monotonic() - t0, rss))
+            rss, parts = memory_sample(me)
+            samples.append((time.monotonic() - t0, rss, parts))
 
     th = threading.Thread(target=sampler, daemon=True) if sample_memory else None
     if th:
@@ -606,13 +642,19 @@ def tick_histogram(session_dir: Path) -> dict[str, Any]:
     return {"edges_us": [*edges_us[:-1], "inf"], "counts": counts.tolist()}
 
 
-def memory_figures(samples: list[tuple[float, int]], session_s: float | None = None) -> dict[str, Any]:
-    """Peak RSS and its growth over the second half of the samples (t wall s, RSS bytes).
+def _parts_of(sample: tuple[Any, ...]) -> Mapping[str, int]:
+    return sample[2] if len(sample) > 2 else {}
+
+
+def memory_figures(samples: Sequence[tuple[Any, ...]], session_s: float | None = None) -> dict[str, Any]:
+    """Peak RSS and its growth over the second half of the samples (t wall s, RSS bytes[, parts]).
 
     Growth is a least-squares slope per wall-clock minute and, given the session's length
     ``session_s`` (control time), per session minute too: a ``--fast`` session runs several times
     faster than real time, so what grows per chunk written shows up per wall minute, what grows
-    per tick per session minute. ``flat`` needs both below 1 MB/min.
+    per tick per session minute. ``flat`` needs both below 1 MB/min. Samples that carry their
+    parts (``memory_sample``) give each part's end and slope too (``parts``); the slope is linear
+    in the samples, so the parts' slopes sum to the total's when the parts sum to the RSS.
     """
     if not samples:
         return {
@@ -625,16 +667,26 @@ def memory_figures(samples: list[tuple[float, int]], session_s: float | None = N
     rss = np.array([s[1] for s in samples]) / 2**20
     enough = len(samples) >= 4  # fewer: a session too short for a slope, the peak only
     half = t >= t[-1] / 2  # after warm-up: ring buffers full, caches filled
-    slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if enough and half.sum() >= 3 else None
+    fit = enough and half.sum() >= 3
+
+    def slope_of(mb: np.ndarray) -> float:
+        return float(np.polyfit(t[half], mb[half], 1)[0] * 60.0)
+
+    slope = slope_of(rss) if fit else None
     # Control time runs session_s / wall_s times faster than the samples' clock.
     speed = session_s / float(t[-1]) if session_s and t[-1] > 0 else None
     per_session = slope / speed if slope is not None and speed else None
+    parts: dict[str, dict[str, float | None]] = {}
+    for name in sorted({k for s in samples for k in _parts_of(s)}):
+        mb = np.array([_parts_of(s).get(name, 0) for s in samples]) / 2**20
+        parts[name] = {"end_MB": float(mb[-1]), "growth_MB_per_min": slope_of(mb) if fit else None}
     return {
         "peak_rss_MB": float(rss.max()),
         "rss_start_MB": float(rss[0]),
         "rss_end_MB": float(rss[-1]),
         "growth_MB_per_min": slope,
         "growth_MB_per_session_min": per_session,
+        **({"parts": parts} if parts else {}),
         "flat": (slope is not None and abs(slope) < 1.0 and (per_session is None or abs(per_session) < 1.0))
         if enough
         else None,
@@ -1021,6 +1073,13 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
         if m["peak_rss_MB"] is not None
         else "memory: n/a"
     )
+    parts = m.get("parts") or {}
+    grown = {k: v["growth_MB_per_min"] for k, v in parts.items() if v["growth_MB_per_min"] is not None}
+    if grown:
+        lines.append(
+            "  by process and kind of page, MB/min (end MB): "
+            + ", ".join(f"{k} {g:+.2f} ({parts[k]['end_MB']:.0f})" for k, g in grown.items())
+        )
     rep = r.get("report")
     if rep:
         lines.append(

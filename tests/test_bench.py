@@ -153,6 +153,10 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert {"joint1", "joint5"} <= set(r["can"]["round_trip_s"])
     # 5. memory
     assert _number(r["memory"]["peak_rss_MB"]) and r["memory"]["peak_rss_MB"] > 50
+    # by process and kind of page: the control process and its recorder, each sampled as it ran
+    parts = r["memory"]["parts"]
+    assert {"control anon", "control file", "exo-recorder anon"} <= set(parts), parts
+    assert sum(v["end_MB"] for v in parts.values()) == pytest.approx(r["memory"]["rss_end_MB"], abs=1.0)
     # the targets table names every target, with the measured value beside it
     for k in TARGETS:
         assert r["targets"][k]["met"] in (True, False), k
@@ -163,6 +167,7 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     # the readable table of the same result (what `exoapp bench` prints without --json)
     text = table(r, None)
     assert "--fast real-time factor (hold, no models, 3 s)" in text
+    assert "by process and kind of page, MB/min (end MB): " in text and "exo-recorder anon" in text
     assert "exoapp's session used CPU (of one core): " in text and "mirror-plan" in text
     assert "bare loop before it" in text and "bare loop after it" in text
     assert "the targets compare exoapp with the bare loops' best" in text
@@ -360,3 +365,50 @@ def test_memory_figures_give_the_peak_of_a_session_too_short_for_a_slope() -> No
     assert steady["flat"] is True
     growing = memory_figures([(0.5 * i, (700 + 10 * i) * mb) for i in range(1, 9)], 4.0)
     assert growing["growth_MB_per_min"] == pytest.approx(1200.0) and growing["flat"] is False
+
+
+def test_memory_figures_say_which_part_grew() -> None:
+    from exoapp.bench import memory_figures
+
+    mb = 2**20
+    # The control process's heap grows 2 MB a sample, its mapped files shrink 1, the recorder's
+    # heap stays put: the parts' slopes are those, and they sum to the total's.
+    samples = []
+    for i in range(1, 13):
+        parts = {"control anon": (400 + 2 * i) * mb, "control file": (300 - i) * mb}
+        parts["exo-recorder anon"] = 100 * mb
+        samples.append((0.5 * i, sum(parts.values()), parts))
+    m = memory_figures(samples, 6.0)
+    g = {k: v["growth_MB_per_min"] for k, v in m["parts"].items()}
+    assert g["control anon"] == pytest.approx(240.0) and g["control file"] == pytest.approx(-120.0)
+    assert g["exo-recorder anon"] == pytest.approx(0.0, abs=1e-9)
+    assert sum(g.values()) == pytest.approx(m["growth_MB_per_min"]) == pytest.approx(120.0)
+    assert m["parts"]["control file"]["end_MB"] == 288.0
+    # A process that appears late counts 0 before it does; samples without parts give none.
+    samples[0][2].pop("exo-recorder anon")
+    assert memory_figures(samples, 6.0)["parts"]["exo-recorder anon"]["end_MB"] == 100.0
+    assert "parts" not in memory_figures([(0.5 * i, 700 * mb) for i in range(1, 9)], 4.0)
+
+
+def test_memory_sample_splits_each_process_rss_into_its_kinds() -> None:
+    from exoapp.bench import _comm, _rss_status, memory_sample
+
+    child = subprocess.Popen(
+        [sys.executable, "-c", "import sys; print('up', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert child.stdin is not None and child.stdout is not None
+    try:
+        assert child.stdout.readline() == "up\n"
+        name = _comm(child.pid)
+        total, parts = memory_sample(os.getpid())
+        assert {"control anon", "control file", "control shmem", f"{name} anon", f"{name} file"} <= set(parts)
+        # VmRSS is the sum of the three kinds, process by process, read apart: allow a few pages.
+        assert abs(sum(parts.values()) - total) < 64 * 4096
+        assert parts[f"{name} anon"] > 0 and parts["control anon"] > parts[f"{name} anon"]
+    finally:
+        child.stdin.close()
+        child.wait()
+    assert _rss_status(child.pid) == {}
