@@ -872,12 +872,23 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
         return {"value": value, "target": limit, "met": value <= limit if less else value >= limit}
 
     loop = r["loop"]
+    ex = loop["exoapp"]
+    # A realtime session that stopped on its own (a safety stop) did not run the loop's duration:
+    # its figures cover the ticks before the stop, not the minute the targets are set for.
+    cut = ex.get("stopped_by") not in (None, "end of session")
+
+    def t_loop(value: float | None, limit: float) -> dict[str, Any]:
+        if not cut:
+            return t(value, limit)
+        why = f"the realtime session stopped after {ex.get('ticks')} ticks ({ex['stopped_by']})"
+        return {"value": value, "target": limit, "met": None, "why": why}
+
     return {
-        "late_p99_ratio_max_2": t(loop["late_p99_ratio"], 2.0),
-        "missed_beyond_bare_0": t(float(loop["missed_beyond_bare"]), 0.0),
+        "late_p99_ratio_max_2": t_loop(loop["late_p99_ratio"], 2.0),
+        "missed_beyond_bare_0": t_loop(float(loop["missed_beyond_bare"]), 0.0),
         "controller_safety_dynamics_p99_us_max_150": t(c["controller_safety_dynamics"]["p99_us"], 150.0),
-        "controller_safety_dynamics_in_loop_p99_us_max_150": t(
-            (loop["exoapp"].get("ctrl_us") or {}).get("p99"), 150.0
+        "controller_safety_dynamics_in_loop_p99_us_max_150": t_loop(
+            (ex.get("ctrl_us") or {}).get("p99"), 150.0
         ),
         "refinement_qp_p99_us_max_1000": t(c["refinement_qp"]["p99_us"], 1000.0),
         "predictor_p99_us_max_10000": t(c["predictor_32_samples"]["p99_us"], 10000.0),
@@ -1098,5 +1109,6 @@ def table(r: dict[str, Any], prev: dict[str, Any] | None) -> str:
             and val is not None
         ):
             was = f"   (last run {prev['targets'][k]['value']:.3g})"
-        lines.append(f"  {k:<50} {('n/a' if val is None else f'{val:.3g}'):>8}  {met}{was}")
+        why = f" ({v['why']})" if v.get("why") else ""
+        lines.append(f"  {k:<50} {('n/a' if val is None else f'{val:.3g}'):>8}  {met}{why}{was}")
     return "\n".join(lines) + "\n"

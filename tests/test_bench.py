@@ -30,6 +30,7 @@ from exoapp.bench import (
     measured_alone,
     miss_episodes,
     table,
+    targets,
 )
 from exoapp.cli import app
 from exoapp.config import NO_OVERRUN_STOP
@@ -205,6 +206,19 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     early = {**ex, "stopped_by": "the planner stopped", "ticks": 900}
     stopped = {**r, "loop": {**r["loop"], "exoapp": early}}
     assert "stopped safely on its own (the planner stopped) after 900 ticks" in table(stopped, None)
+    # ... and its loop targets are not measured: 900 ticks are not the minute they are set for
+    cut = targets(stopped)
+    for k in (
+        "late_p99_ratio_max_2",
+        "missed_beyond_bare_0",
+        "controller_safety_dynamics_in_loop_p99_us_max_150",
+    ):
+        assert cut[k]["met"] is None and "stopped after 900 ticks (the planner stopped)" in cut[k]["why"]
+        assert cut[k]["value"] == r["targets"][k]["value"]  # the figure itself still reported
+    assert cut["refinement_qp_p99_us_max_1000"] == r["targets"]["refinement_qp_p99_us_max_1000"]
+    assert "not measured (the realtime session stopped after 900 ticks" in table(
+        {**stopped, "targets": cut}, None
+    )
 
 
 def test_the_targets_take_each_figure_from_the_quieter_bare_loop() -> None:
