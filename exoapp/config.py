@@ -251,6 +251,13 @@ class RefinementConfig:
     enabled: bool = param(True, "-", "refine references with the QP (off: the reference is the command)")
     period_s: float = param(0.01, "s", "planning period Δt (one QP per period)", lo=1e-3, hi=0.1)
     horizon: int = param(7, "-", "prediction horizon N_p in planning steps", lo=1, hi=50)
+    process_lead_s: float = param(
+        0.02,
+        "s",
+        "a planner in a worker process plans from this far ahead of the tick, and its plan is taken then",
+        lo=0,
+        hi=0.1,
+    )
     q_weight: tuple[float, ...] = param((1e3,) * 5, "1/rad²", "Q: weight of ‖q_d - q_r‖², joints 1-5", lo=0)
     r_weight: tuple[float, ...] = param(
         (1e-3,) * 5, "s⁴/rad²", "R: weight of ‖u_d‖² (desired acceleration)", lo=0, lo_open=True

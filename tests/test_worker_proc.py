@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from exoapp.config import RefinementConfig as AppConfigRefinement
 from exoapp.config import without_overrun_stop
 from exoapp.errors import ExoappError
 from exoapp.runtime.session import RunOptions, run_session
@@ -127,6 +128,14 @@ def test_realtime_mirroring_plans_in_a_worker_process(tmp_path: Path) -> None:
     assert m["tracking_rmse_deg"][1] < 3.0
     sig = readers.signals_numpy(path, ["t", "qd_d_2"])
     assert np.abs(sig["qd_d_2"][(sig["t"] > 1.0) & (sig["t"] < 2.5)]).max() > 0.05  # it moved
+    # The process's plans reach the tick milliseconds late; each waits for its start, so q̇_d
+    # moves at most a_max·dt a tick, but where a plan came after its start (PlanFeed).
+    feed = m["plan_feed"]
+    assert feed["taken"] >= 200 and feed["lead_ms"] == pytest.approx(20.0) and feed["delay_p50_ms"] > 0
+    qd_d = readers.signals_numpy(path, [f"qd_d_{j}" for j in range(1, 6)])
+    vd = np.stack([qd_d[f"qd_d_{j}"] for j in range(1, 6)], axis=1)[sig["t"] < 3.0]
+    step = max(AppConfigRefinement().qdd_max_rad_s2) * 1e-3 + 1e-9
+    assert np.sum(np.abs(np.diff(vd, axis=0)).max(axis=1) > step) <= feed["late"], feed
     # The summary says where the CPU went, the planner process under its own name (a QP every
     # 10 ms is more than 1 % of a core); no part used more than a whole CPU.
     share = s["cpu_share"]
@@ -159,6 +168,13 @@ def test_realtime_passive_following_plans_in_a_worker_process(tmp_path: Path) ->
     t, dev = sig["t"], np.abs(sig["q_d_2"] - sig["q_r_2"])
     assert dev[(t > 0.1) & (t < 1.9)].max() == 0.0  # q_d = q_r while the cycles are not refined
     assert dev[(t > 2.1) & (t < 3.5)].max() > 1e-4  # then the process's plans drive q_d
+    # planned 20 ms ahead and taken at their starts: q̇_d jumps only where a plan came late
+    feed = m["plan_feed"]
+    assert feed["taken"] >= 100 and feed["lead_ms"] == pytest.approx(20.0), feed
+    qd_d = readers.signals_numpy(path, [f"qd_d_{j}" for j in range(1, 6)])
+    vd = np.stack([qd_d[f"qd_d_{j}"] for j in range(1, 6)], axis=1)[(t > 2.1) & (t < 3.5)]
+    step = max(AppConfigRefinement().qdd_max_rad_s2) * 1e-3 + 1e-9
+    assert np.sum(np.abs(np.diff(vd, axis=0)).max(axis=1) > step) <= feed["late"], feed
 
 
 def test_plan_feed_takes_each_new_plan_once_and_says_when_none_came() -> None:
@@ -192,6 +208,81 @@ def test_plan_feed_takes_each_new_plan_once_and_says_when_none_came() -> None:
             feed.check(0.32, "test")
     finally:
         box.close()
+
+
+def _feed_the_tick(lead_s: float, delays_s: list[float], take_at_start: bool) -> tuple[np.ndarray, Any]:
+    """A planner process asked every 10 ms for a plan toward a moving reference, each plan
+    reaching the tick ``delays_s[k]`` after it was asked; the tick's q̇_d at each 1 ms tick, and
+    the feed. ``take_at_start``: plans start ``lead_s`` ahead (as now); else from the tick that
+    asked (as before 2026-12-22)."""
+    from exoapp.config import AppConfig
+    from exoapp.refine.planner import Refiner
+    from exoapp.refine.process import PlanFeed, plan_outbox, write_plan
+
+    cfg = AppConfig()
+    rc = cfg.refinement
+    q0 = np.array([-0.3, 0.6, 0.0, 0.9, 0.0])
+    worker = Refiner(cfg, q0, log_event=lambda *a, **k: None)  # the planner process's own
+    box = Mailbox(plan_outbox(rc.horizon))
+
+    class Proc:  # what PlanFeed reads of a ProcessWorker
+        outbox = box
+        error: str | None = None
+
+    dt, n_ticks = 1e-3, 400
+    try:
+        feed = PlanFeed(Proc(), worker.plan, tick_s=dt, lead_s=lead_s)  # type: ignore[arg-type]
+        arrivals = []
+        rng = np.random.default_rng(0)
+        for k, delay in enumerate(delays_s):  # the worker's side, ahead of time
+            t_asked = k * rc.period_s
+            t0 = t_asked + (lead_s if take_at_start else 0.0)
+            # a moving reference, seen each time with an error that changes sign, as a noisy
+            # prediction's can
+            knots = q0 + 0.1 * np.sin(np.pi * (t0 + rc.period_s * np.arange(1, rc.horizon + 1))[:, None])
+            knots += (-1) ** k * 2e-3 + rng.normal(0.0, 5e-4, knots.shape)
+            # one plan at a time: a late one delays the next
+            arrival = max(t_asked + delay, arrivals[-1][0] + dt if arrivals else 0.0)
+            arrivals.append((arrival, worker.replan(t0, knots)))
+        q, v, a = np.zeros(5), np.zeros(5), np.zeros(5)
+        vd = np.zeros((n_ticks, 5))
+        for i in range(n_ticks):
+            t = i * dt
+            while arrivals and arrivals[0][0] <= t + 1e-9:
+                out = box.begin()
+                write_plan(out, arrivals.pop(0)[1])
+                box.end()
+            feed.take(t)
+            feed.plan.sample(t, q, v, a)
+            vd[i] = v
+    finally:
+        box.close()
+    return vd, feed
+
+
+def test_plan_feed_keeps_a_plan_until_its_start_so_the_reference_stays_continuous() -> None:
+    # Each plan reaches the tick 7 ms after it was asked for, one 27 ms. Taken on arrival, from the
+    # tick that asked, each switch jumps q̇_d by the two plans' accelerations times 7 ms: the
+    # realtime mirroring sessions of 2026-12-22 jumped 0.1 rad/s a hundred times a second.
+    a_max = np.asarray(AppConfigRefinement().qdd_max_rad_s2)
+    delays = [7e-3] * 30
+    delays[15] = 27e-3
+    step = float(a_max.max()) * 1e-3 + 1e-9  # the most q̇_d moves in one tick inside a plan
+    vd, _ = _feed_the_tick(0.0, delays, take_at_start=False)
+    assert np.sum(np.abs(np.diff(vd, axis=0)).max(axis=1) > step) >= 20  # of 30 plans
+    # Planned 20 ms ahead and kept until its start, every plan but the late one switches smoothly.
+    vd, feed = _feed_the_tick(0.02, delays, take_at_start=True)
+    jumps = np.abs(np.diff(vd, axis=0)).max(axis=1) > step
+    st = feed.stats()
+    assert st["taken"] == 30 and st["late"] == 1 and st["late_max_ms"] == pytest.approx(7.0)
+    assert 0 < np.sum(jumps) <= st["late"]  # the one late plan, taken 7 ms after its start
+    assert st["delay_p50_ms"] == pytest.approx(7.0) and st["delay_max_ms"] == pytest.approx(27.0)
+    assert st["delay_p99_ms"] == pytest.approx(18.0)  # the plan after the late one waited for it
+    assert st["lead_ms"] == pytest.approx(20.0) and st["lead_min_ms"] == pytest.approx(-7.0)
+    # Plans 5 ms late on a lead of two planning periods: two wait at once, each taken at its start.
+    vd, feed = _feed_the_tick(0.02, [5e-3] * 30, take_at_start=True)
+    assert feed.stats()["late"] == 0 and np.abs(np.diff(vd, axis=0)).max() <= step
+    assert np.abs(vd).max() > 0.3  # it moved
 
 
 def test_realtime_detector_scores_in_a_worker_process(tmp_path: Path) -> None:

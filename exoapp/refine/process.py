@@ -22,6 +22,7 @@ so a seed still gives the same session bit for bit.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -50,40 +51,126 @@ def write_plan(out: dict[str, Vec], plan: Plan) -> None:
 
 
 class PlanFeed:
-    """The tick's side of a planner process: the newest plan, taken from its outbox."""
+    """The tick's side of a planner process: the plan in force, taken from its outbox.
 
-    def __init__(self, proc: ProcessWorker, plan: Plan, *, stale_s: float = 0.25) -> None:
+    A plan made in a worker process reaches the tick some milliseconds after the time it was
+    planned from: the predictor's call, the solve and a wake-up later. Taking it on arrival would
+    jump q̇_d by the difference of the two plans' accelerations times that delay (about 0.1 rad/s
+    a hundred times a second in a realtime mirroring session, up to 0.6; docs/refinement.md). So a
+    planner in a process plans from a start time ahead of the tick (``refinement.process_lead_s``),
+    from the plan in force's state then, and the feed keeps a plan that arrives before its start
+    until the tick reaches it: the reference stays continuous. A plan that arrives after its start
+    is taken at once and counted (``late``), with how late it was.
+    """
+
+    #: Delays counted one by one up to this many ticks; longer ones share the last count.
+    DELAY_TICKS = 100
+
+    def __init__(
+        self,
+        proc: ProcessWorker,
+        plan: Plan,
+        *,
+        stale_s: float = 0.25,
+        tick_s: float = 1e-3,
+        lead_s: float = 0.0,
+    ) -> None:
         self.proc = proc
-        self.plan = plan  # the plan in force until the first one arrives (a hold)
+        self.plan = plan  # the plan in force (a hold until the first one arrives)
+        self.pending: deque[Plan] = deque()  # arrived, each to be taken at its start time
         self.out = proc.outbox.empty_like()  # the last outbox read, extra fields included
         self.stale_s = stale_s
+        self._half_tick = 0.5 * tick_s
+        self._tick_s = tick_s
+        self.lead_s = lead_s
+        # How long each plan took from the tick it was asked at (its start less the lead) to the
+        # tick that read it, in ticks: what the lead has to cover.
+        self.delay_counts = np.zeros(self.DELAY_TICKS + 1, dtype=np.int64)
         self._seq = -1
         self._n = 0.0
         self._last_t = 0.0
         self._horizon = int(self.out["u"].shape[0])
+        self.n_taken = 0
+        self.n_late = 0
+        self.late_max_s = 0.0
+        self.lead_min_s = math.inf  # the least time between a plan's arrival and its start
 
     def take(self, t: float) -> bool:
-        """Read the outbox (a few small copies); True when it held a new plan, now ``self.plan``."""
+        """Read the outbox (a few small copies) and take the plan due at t; True when the plan in
+        force changed."""
+        changed = False
+        while self.pending and t >= self.pending[0].t0 - self._half_tick:
+            self._put_in_force(self.pending.popleft(), t)
+            changed = True
         got = self.proc.outbox.read_into(self.out, self._seq)
         if got is None:
-            return False
+            return changed
         self._seq = got
         o = self.out
         if o["n"][0] == self._n:
-            return False
+            return changed
         self._n = float(o["n"][0])
-        self.plan = Plan(
+        plan = Plan(
             float(o["t0"][0]), self.plan.dt, o["q"].copy(), o["v"].copy(), o["u"].copy(),
             np.zeros(self._horizon + 1), self.plan.a_max,
         )  # fmt: skip
         self._last_t = t
+        self.lead_min_s = min(self.lead_min_s, plan.t0 - t)
+        delay = round((t - (plan.t0 - self.lead_s)) / self._tick_s)
+        self.delay_counts[min(max(delay, 0), self.DELAY_TICKS)] += 1
+        # Plans come in the order of their starts, each from the state of the one before: with a
+        # lead longer than the planning period, several wait their turn.
+        if plan.t0 > t + self._half_tick:
+            self.pending.append(plan)
+            return changed
+        self._put_in_force(plan, t)
         return True
+
+    def _put_in_force(self, plan: Plan, t: float) -> None:
+        late = t - plan.t0
+        if late > self._half_tick:
+            self.n_late += 1
+            self.late_max_s = max(self.late_max_s, late)
+        self.plan = plan
+        self.n_taken += 1
 
     def check(self, t: float, who: str) -> None:
         """Raise when no plan came for ``stale_s``: the planner process is gone or stuck."""
         if t - self._last_t > self.stale_s:
             why = self.proc.error or f"no plan for {self.stale_s:g} s"
             raise ExoappError(f"{who}: the planner process stopped ({why})")
+
+    def stats(self) -> dict[str, Any]:
+        """How the plans reached the tick: taken, taken after their start (and the worst by how
+        much), the lead they were planned with, and their delay from the tick that asked for them
+        to the tick that read them (p50, p99, max; the last counts a delay over ``DELAY_TICKS``
+        ticks as that many)."""
+        c = self.delay_counts
+        n = int(c.sum())
+
+        def rank(p: float) -> float | None:
+            if n == 0:
+                return None
+            return (
+                float(np.searchsorted(np.cumsum(c), math.floor((n - 1) * p / 100) + 1)) * self._tick_s * 1e3
+            )
+
+        return {
+            "taken": self.n_taken,
+            "late": self.n_late,
+            "late_max_ms": self.late_max_s * 1e3,
+            "lead_ms": self.lead_s * 1e3,
+            "lead_min_ms": self.lead_min_s * 1e3 if math.isfinite(self.lead_min_s) else None,
+            "delay_p50_ms": rank(50),
+            "delay_p99_ms": rank(99),
+            "delay_max_ms": float(np.flatnonzero(c)[-1]) * self._tick_s * 1e3 if n else None,
+        }
+
+
+def process_lead_s(cfg: Any) -> float:
+    """``refinement.process_lead_s`` on the tick grid: a plan's start is a tick's time."""
+    dt = 1.0 / cfg.loop.rate_hz
+    return round(cfg.refinement.process_lead_s / dt) * dt
 
 
 def refine_mailboxes(n_knots: int) -> tuple[Spec, Spec]:

@@ -56,7 +56,7 @@ from exoapp.predict.base import Predictor
 from exoapp.predict.forward import ForwardIntegration
 from exoapp.refine.planner import Refiner, check_range, plan_range
 from exoapp.refine.preemptive import preemptive_tune
-from exoapp.refine.process import PlanFeed, plan_outbox, write_plan
+from exoapp.refine.process import PlanFeed, plan_outbox, process_lead_s, write_plan
 from exoapp.refine.qp import Plan, hold_plan
 
 OPTIONS = ("predictor", "q_min_deg", "q_max_deg", "epsilon", "stale_s", "jump_deg", "planner", "inject")
@@ -126,7 +126,11 @@ def _parse_inject(v: Any) -> tuple[str, float]:
 
 class MirrorPlanner:
     """Steps 3-6 of the chain: history -> prediction -> Algorithm 1 -> the QP. Runs inline (``--fast``,
-    or a ``planner=thread`` option) or in a worker process (``--realtime``: ``worker_factory``)."""
+    or a ``planner=thread`` option) or in a worker process (``--realtime``: ``worker_factory``).
+
+    Each plan starts ``lead_s`` after the time it is asked for: 0 inline, where the tick takes it at
+    once; ``refinement.process_lead_s`` in a worker process, whose plan reaches the tick later and
+    waits in :class:`PlanFeed` for its start (exoapp.refine.process)."""
 
     def __init__(
         self,
@@ -135,8 +139,10 @@ class MirrorPlanner:
         q0: np.ndarray,
         log_event: Any,
         predictor: Predictor | None = None,
+        lead_s: float = 0.0,
     ) -> None:
         self.cfg = cfg
+        self.lead_s = lead_s
         self.log_event = log_event
         self.q_min = np.asarray(o["q_min"], dtype=float)
         self.q_max = np.asarray(o["q_max"], dtype=float)
@@ -200,9 +206,9 @@ class MirrorPlanner:
                     age_s=t - last_tc,
                 )
             q_hold, v, a = np.empty(5), np.empty(5), np.empty(5)
-            self.refiner.plan.sample(t, q_hold, v, a)
+            self.refiner.plan.sample(t + self.lead_s, q_hold, v, a)
             self._knots[:] = q_hold
-            return self.refiner.replan(t, self._knots)
+            return self.refiner.replan(t + self.lead_s, self._knots)
         if self.lost:
             self.lost = False
             if self.started:
@@ -226,15 +232,16 @@ class MirrorPlanner:
         self.held += held.sum(axis=0)
         self.n_tuned += held.shape[0]
         # The tuned reference lives on the prediction's times t_last + k/rate; the plan's knots at
-        # t + iΔt read it by linear interpolation (the last value past its end).
+        # t0 + iΔt read it by linear interpolation (the last value past its end).
+        t0 = t + self.lead_s
         tt = t_last + self._pred_t
         for j in range(5):
-            self._knots[:, j] = np.interp(t + self._plan_t, tt, q_r[1:, j])
+            self._knots[:, j] = np.interp(t0 + self._plan_t, tt, q_r[1:, j])
         self.q_r_now = self._knots[0].copy()
         w = 1.0
         if grad is not None:
             w = weighting(s0, self.cfg.controller)
-        return self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+        return self.refiner.replan(t0, self._knots, s0=s0, grad_tau_e=grad, w=w)
 
     def stats(self) -> dict[str, Any]:
         return {
@@ -270,7 +277,9 @@ def worker_factory(config: dict[str, Any], log_event: Any) -> MirrorPlanner:
     from exoapp.config import from_dict
 
     cfg = from_dict(AppConfig, config["cfg"])
-    return MirrorPlanner(cfg, config["options"], np.asarray(config["q0"]), log_event)
+    return MirrorPlanner(
+        cfg, config["options"], np.asarray(config["q0"]), log_event, lead_s=process_lead_s(cfg)
+    )
 
 
 def _mailboxes(n_knots: int) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]]]:
@@ -406,7 +415,12 @@ class MirrorMode(Mode):
             self.h_t, self.h_q = f["h_t"], f["h_q"]  # the history lives in the inbox
             self._in = f
             self.a_max = np.asarray(cfg.refinement.qdd_max_rad_s2, dtype=float)
-            self.feed: PlanFeed | None = PlanFeed(self.proc, hold_plan(0.0, q0, self.a_max, cfg.refinement))
+            self.feed: PlanFeed | None = PlanFeed(
+                self.proc,
+                hold_plan(0.0, q0, self.a_max, cfg.refinement),
+                tick_s=self.dt,
+                lead_s=process_lead_s(cfg),
+            )
             self.planner: MirrorPlanner | None = None
             predictor_name = "in worker process"
         else:
@@ -551,5 +565,6 @@ class MirrorMode(Mode):
                 "predictions": stats.get("predictions"),
                 "stream": {"jumps_rejected": self.jumps, "lost_events": stats.get("lost_events")},
                 "refinement": stats.get("refinement"),
+                "plan_feed": self.feed.stats() if self.feed is not None else None,
             }
         }

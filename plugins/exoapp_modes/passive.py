@@ -65,7 +65,7 @@ from exoapp.promp.individualize import Individualizer, Settings
 from exoapp.promp.model import ProMP, basis, fit_weights
 from exoapp.promp.profile import PatientProfile, ProfileError, check_id, profiles_root
 from exoapp.refine.planner import Refiner
-from exoapp.refine.process import PlanFeed, refine_mailboxes
+from exoapp.refine.process import PlanFeed, process_lead_s, refine_mailboxes
 from exoapp.refine.qp import hold_plan
 from exoapp.runtime.worker_proc import ProcessWorker
 
@@ -274,6 +274,7 @@ class PassiveMode(Mode):
         self.refiner: Refiner | None = None
         self.proc: ProcessWorker | None = None
         self.feed: PlanFeed | None = None
+        self.lead_s = 0.0
         if self.refine:
             self.n_knots = cfg.refinement.horizon
             self.dt_plan = cfg.refinement.period_s
@@ -293,7 +294,15 @@ class PassiveMode(Mode):
                     ctx.log_event,
                 )
                 a_max = np.asarray(cfg.refinement.qdd_max_rad_s2, dtype=float)
-                self.feed = PlanFeed(self.proc, hold_plan(0.0, self.q0, a_max, cfg.refinement))
+                # The process's plan reaches the tick late: it is planned from this far ahead and
+                # taken at its start (exoapp.refine.process.PlanFeed).
+                self.lead_s = process_lead_s(cfg)
+                self.feed = PlanFeed(
+                    self.proc,
+                    hold_plan(0.0, self.q0, a_max, cfg.refinement),
+                    tick_s=self.dt,
+                    lead_s=self.lead_s,
+                )
             else:
                 self.refiner = Refiner(cfg, self.q0, log_event=ctx.log_event)
         ctx.add_worker(Worker("passive-plan", cfg.refinement.period_s, self._work))
@@ -365,7 +374,8 @@ class PassiveMode(Mode):
         if not self.processed and self._tick_in_cycle(t) > self.n_lift:
             self._process_lift()
         if self.refine:
-            k0 = round(t / self.dt)
+            t0 = t + self.lead_s  # the plan's start: now inline, ahead for a planner process
+            k0 = round(t0 / self.dt)
             for i in range(self.n_knots):
                 k = k0 + round((i + 1) * self.dt_plan / self.dt)
                 c, idx = divmod(k, self.n_cycle)
@@ -383,7 +393,7 @@ class PassiveMode(Mode):
                 self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
                 return
             f = self.proc.inbox.begin()  # the planner process reads a consistent copy (seqlock)
-            f["t"][0] = t
+            f["t"][0] = t0
             f["knots"][...] = self._knots
             f["s0"][0] = s0
             f["has_grad"][0] = 0.0 if grad is None else 1.0
@@ -564,6 +574,7 @@ class PassiveMode(Mode):
             "fit": self.fit_to,
             "planner": self._planner_kind(),
             "refinement": refinement,
+            "plan_feed": self.feed.stats() if self.feed is not None else None,
             "stop_requested": self.stop_reason,
             "cycle_s": self.T_cycle,
             "repetitions": self.repetitions,
