@@ -55,8 +55,8 @@ class PlanFeed:
 
     A plan made in a worker process reaches the tick some milliseconds after the time it was
     planned from: the predictor's call, the solve and a wake-up later. Taking it on arrival would
-    jump q̇_d by the difference of the two plans' accelerations times that delay (about 0.1 rad/s
-    a hundred times a second in a realtime mirroring session, up to 0.6; docs/refinement.md). So a
+    jump q̇_d by the difference of the two plans' accelerations times that delay (at 96 % of the
+    switches in the bench's realtime mirroring session, by up to 0.61 rad/s; docs/refinement.md). So a
     planner in a process plans from a start time ahead of the tick (``refinement.process_lead_s``),
     from the plan in force's state then, and the feed keeps a plan that arrives before its start
     until the tick reaches it: the reference stays continuous. A plan that arrives after its start
