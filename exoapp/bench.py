@@ -646,6 +646,29 @@ def _parts_of(sample: tuple[Any, ...]) -> Mapping[str, int]:
     return sample[2] if len(sample) > 2 else {}
 
 
+def _while_running(samples: Sequence[tuple[Any, ...]]) -> Sequence[tuple[Any, ...]]:
+    """The samples less those at the end taken after a process of the session had exited.
+
+    The recorder exits as the session ends, and the sampler may read once or twice more before it
+    stops. A recorder of 130 MB gone from the last samples pulls the slope down, the more the
+    shorter the session (the 1800 s session of 2026-12-22 lost it in its last). A process counts
+    as there while it has anonymous pages; the processes there in the middle sample are the
+    session's."""
+    if not samples or not _parts_of(samples[0]):
+        return samples
+
+    def there(sample: tuple[Any, ...]) -> frozenset[str]:
+        return frozenset(
+            k.rsplit(" ", 1)[0] for k, v in _parts_of(sample).items() if k.endswith(" anon") and v > 0
+        )
+
+    session = there(samples[len(samples) // 2])
+    end = len(samples)
+    while end > len(samples) // 2 and not session <= there(samples[end - 1]):
+        end -= 1
+    return samples[:end]
+
+
 def memory_figures(samples: Sequence[tuple[Any, ...]], session_s: float | None = None) -> dict[str, Any]:
     """Peak RSS and its growth over the second half of the samples (t wall s, RSS bytes[, parts]).
 
@@ -663,6 +686,8 @@ def memory_figures(samples: Sequence[tuple[Any, ...]], session_s: float | None =
             "growth_MB_per_session_min": None,
             "flat": None,
         }
+    n_all = len(samples)
+    samples = _while_running(samples)
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1] for s in samples]) / 2**20
     enough = len(samples) >= 4  # fewer: a session too short for a slope, the peak only
@@ -687,6 +712,7 @@ def memory_figures(samples: Sequence[tuple[Any, ...]], session_s: float | None =
         "growth_MB_per_min": slope,
         "growth_MB_per_session_min": per_session,
         **({"parts": parts} if parts else {}),
+        "samples_after_exit": n_all - len(samples),
         "flat": (slope is not None and abs(slope) < 1.0 and (per_session is None or abs(per_session) < 1.0))
         if enough
         else None,

@@ -402,6 +402,18 @@ def test_memory_figures_say_which_part_grew() -> None:
     samples[0][2].pop("exo-recorder anon")
     assert memory_figures(samples, 6.0)["parts"]["exo-recorder anon"]["end_MB"] == 100.0
     assert "parts" not in memory_figures([(0.5 * i, 700 * mb) for i in range(1, 9)], 4.0)
+    # The recorder exits as the session ends: samples read after that are no growth, left out.
+    steady = [
+        (0.5 * i, 500 * mb, {"control anon": 400 * mb, "exo-recorder anon": 100 * mb}) for i in range(1, 13)
+    ]
+    gone = [
+        (6.5, 400 * mb, {"control anon": 400 * mb, "exo-recorder anon": 0}),
+        (7.0, 400 * mb, {"control anon": 400 * mb}),
+    ]
+    m = memory_figures(steady + gone, 7.0)
+    assert m["samples_after_exit"] == 2 and m["rss_end_MB"] == 500.0
+    assert m["growth_MB_per_min"] == pytest.approx(0.0, abs=1e-9) and m["flat"] is True
+    assert memory_figures(steady, 6.0)["samples_after_exit"] == 0
 
 
 def test_memory_sample_splits_each_process_rss_into_its_kinds() -> None:
