@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from exoapp.config import AppConfig
 from exoapp.errors import ExoappError
 from exoapp.refine.planner import Refiner
 from exoapp.refine.qp import Plan
@@ -63,7 +64,8 @@ class PlanFeed:
     is taken at once and counted (``late``), with how late it was.
     """
 
-    #: Delays counted one by one up to this many ticks; longer ones share the last count.
+    #: Delays counted one by one up to this many ticks beyond the lead; longer ones share the last
+    #: count (the longest is kept exactly beside them).
     DELAY_TICKS = 100
 
     def __init__(
@@ -84,23 +86,22 @@ class PlanFeed:
         self._tick_s = tick_s
         self.lead_s = lead_s
         # How long each plan took from the tick it was asked at (its start less the lead) to the
-        # tick that read it, in ticks: what the lead has to cover.
-        self.delay_counts = np.zeros(self.DELAY_TICKS + 1, dtype=np.int64)
+        # tick that read it, in ticks: what the lead has to cover. A plan is late exactly when its
+        # delay is longer than the lead (an earlier one waits and is taken at its start).
+        self._lead_ticks = round(lead_s / tick_s)
+        self.delay_counts = np.zeros(self._lead_ticks + self.DELAY_TICKS + 1, dtype=np.int64)
+        self.delay_max_s = -math.inf
         self._seq = -1
         self._n = 0.0
         self._last_t = 0.0
         self._horizon = int(self.out["u"].shape[0])
-        self.n_taken = 0
-        self.n_late = 0
-        self.late_max_s = 0.0
-        self.lead_min_s = math.inf  # the least time between a plan's arrival and its start
 
     def take(self, t: float) -> bool:
         """Read the outbox (a few small copies) and take the plan due at t; True when the plan in
         force changed."""
         changed = False
         while self.pending and t >= self.pending[0].t0 - self._half_tick:
-            self._put_in_force(self.pending.popleft(), t)
+            self.plan = self.pending.popleft()
             changed = True
         got = self.proc.outbox.read_into(self.out, self._seq)
         if got is None:
@@ -115,24 +116,16 @@ class PlanFeed:
             np.zeros(self._horizon + 1), self.plan.a_max,
         )  # fmt: skip
         self._last_t = t
-        self.lead_min_s = min(self.lead_min_s, plan.t0 - t)
-        delay = round((t - (plan.t0 - self.lead_s)) / self._tick_s)
-        self.delay_counts[min(max(delay, 0), self.DELAY_TICKS)] += 1
+        delay_s = t - (plan.t0 - self.lead_s)
+        self.delay_max_s = max(self.delay_max_s, delay_s)
+        self.delay_counts[min(max(round(delay_s / self._tick_s), 0), len(self.delay_counts) - 1)] += 1
         # Plans come in the order of their starts, each from the state of the one before: with a
         # lead longer than the planning period, several wait their turn.
         if plan.t0 > t + self._half_tick:
             self.pending.append(plan)
             return changed
-        self._put_in_force(plan, t)
-        return True
-
-    def _put_in_force(self, plan: Plan, t: float) -> None:
-        late = t - plan.t0
-        if late > self._half_tick:
-            self.n_late += 1
-            self.late_max_s = max(self.late_max_s, late)
         self.plan = plan
-        self.n_taken += 1
+        return True
 
     def check(self, t: float, who: str) -> None:
         """Raise when no plan came for ``stale_s``: the planner process is gone or stuck."""
@@ -143,8 +136,8 @@ class PlanFeed:
     def stats(self) -> dict[str, Any]:
         """How the plans reached the tick: taken, taken after their start (and the worst by how
         much), the lead they were planned with, and their delay from the tick that asked for them
-        to the tick that read them (p50, p99, max; the last counts a delay over ``DELAY_TICKS``
-        ticks as that many)."""
+        to the tick that read them (p50, p99, max; the percentiles count a delay more than
+        ``DELAY_TICKS`` ticks beyond the lead as that many, the max is exact)."""
         c = self.delay_counts
         n = int(c.sum())
 
@@ -155,19 +148,20 @@ class PlanFeed:
                 float(np.searchsorted(np.cumsum(c), math.floor((n - 1) * p / 100) + 1)) * self._tick_s * 1e3
             )
 
+        worst = self.delay_max_s if n else None
         return {
-            "taken": self.n_taken,
-            "late": self.n_late,
-            "late_max_ms": self.late_max_s * 1e3,
+            "taken": n - len(self.pending),
+            "late": int(c[self._lead_ticks + 1 :].sum()),
+            "late_max_ms": max(0.0, worst - self.lead_s) * 1e3 if worst is not None else 0.0,
             "lead_ms": self.lead_s * 1e3,
-            "lead_min_ms": self.lead_min_s * 1e3 if math.isfinite(self.lead_min_s) else None,
+            "lead_min_ms": (self.lead_s - worst) * 1e3 if worst is not None else None,
             "delay_p50_ms": rank(50),
             "delay_p99_ms": rank(99),
-            "delay_max_ms": float(np.flatnonzero(c)[-1]) * self._tick_s * 1e3 if n else None,
+            "delay_max_ms": worst * 1e3 if worst is not None else None,
         }
 
 
-def process_lead_s(cfg: Any) -> float:
+def process_lead_s(cfg: AppConfig) -> float:
     """``refinement.process_lead_s`` on the tick grid: a plan's start is a tick's time."""
     dt = 1.0 / cfg.loop.rate_hz
     return round(cfg.refinement.process_lead_s / dt) * dt

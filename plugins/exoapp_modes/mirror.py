@@ -196,6 +196,7 @@ class MirrorPlanner:
         grad: np.ndarray | None = None,
     ) -> Plan:
         fresh = n >= self.n_past and (t - last_tc) <= self.stale_s
+        t0 = t + self.lead_s  # the plan's start
         if not fresh:
             if not self.lost:
                 self.lost = True
@@ -206,9 +207,9 @@ class MirrorPlanner:
                     age_s=t - last_tc,
                 )
             q_hold, v, a = np.empty(5), np.empty(5), np.empty(5)
-            self.refiner.plan.sample(t + self.lead_s, q_hold, v, a)
+            self.refiner.plan.sample(t0, q_hold, v, a)
             self._knots[:] = q_hold
-            return self.refiner.replan(t + self.lead_s, self._knots)
+            return self.refiner.replan(t0, self._knots)
         if self.lost:
             self.lost = False
             if self.started:
@@ -233,7 +234,6 @@ class MirrorPlanner:
         self.n_tuned += held.shape[0]
         # The tuned reference lives on the prediction's times t_last + k/rate; the plan's knots at
         # t0 + iΔt read it by linear interpolation (the last value past its end).
-        t0 = t + self.lead_s
         tt = t_last + self._pred_t
         for j in range(5):
             self._knots[:, j] = np.interp(t0 + self._plan_t, tt, q_r[1:, j])

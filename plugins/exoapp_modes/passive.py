@@ -390,7 +390,7 @@ class PassiveMode(Mode):
             )
             if self.proc is None:
                 assert self.refiner is not None
-                self.refiner.replan(t, self._knots, s0=s0, grad_tau_e=grad, w=w)
+                self.refiner.replan(t0, self._knots, s0=s0, grad_tau_e=grad, w=w)
                 return
             f = self.proc.inbox.begin()  # the planner process reads a consistent copy (seqlock)
             f["t"][0] = t0
