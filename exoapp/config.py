@@ -241,7 +241,27 @@ class SafetyConfig:
     )
     ramp_s: float = param(0.25, "s", "blend from the active command into the compliant hold", lo=0.01, hi=5)
     hold_damping_Nms_rad: float = param(3.0, "N·m·s/rad", "damping of the compliant hold", lo=0, hi=30)
-    release_s: float = param(1.0, "s", "the hold's torque ramps to zero over this at the end", lo=0.01, hi=10)
+    release_s: float = param(
+        1.0,
+        "s",
+        "the hold's gravity compensation ramps to zero over at least this at the end",
+        lo=0.01,
+        hi=10,
+    )
+    release_speed_rad_s: float = param(
+        0.2,
+        "rad/s",
+        "the release lowers the arm joint by joint; one that sinks faster gets its gravity compensation back",
+        lo=0.01,
+        hi=1.0,
+    )
+    release_max_s: float = param(
+        8.0,
+        "s",
+        "a release not done by then ramps the rest out over release_s, damped (logged)",
+        lo=1.0,
+        hi=60,
+    )
 
 
 @dataclass(frozen=True)

@@ -124,7 +124,8 @@ def test_bench_json_reports_every_figure(tmp_path: Path, ueadl: Path) -> None:  
     assert r["targets"]["missed_beyond_bare_0"]["value"] == ex["missed"] - fewest_missed
     fewest_p99 = min(before["late_s"]["p99"], after["late_s"]["p99"])
     assert r["targets"]["late_p99_ratio_max_2"]["value"] == pytest.approx(ex["late_s"]["p99"] / fewest_p99)
-    assert ex["ticks"] == 2000 and sum(ex["tick_s_histogram"]["counts"]) == 2000
+    # 2 s, and the release that lowers the arm after the planned end (docs/safety.md)
+    assert ex["ticks"] >= 2000 and sum(ex["tick_s_histogram"]["counts"]) == ex["ticks"]
     assert ex["overrun_burst"] == NO_OVERRUN_STOP["loop"]["overrun_burst"] == 1000  # its config.toml
     assert ex["models"] == {"predictor": "diffusion", "detector": "diffusion"}
     # where the session's CPU went: the planner and the detector in their processes, by name

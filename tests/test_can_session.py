@@ -99,7 +99,7 @@ def test_log_decoded_by_an_independent_ak_implementation(runs: dict[str, Path]) 
         )
         kd = np.array([((d.data[5] << 4) | (d.data[6] >> 4)) for d in cmds[:n]])
         active = (kd == 0) & (sig["safety_state"] <= 1)
-        assert active.sum() > 0.5 * n
+        assert active.sum() > 0.5 * np.sum(sig["safety_state"] <= 1)  # most ticks in control
         q = (par["T_max"] - par["T_min"]) / 4095
         err = torque[active] - u[active]
         assert np.max(np.abs(err)) <= q * 1.001, np.max(np.abs(err))  # one count: 0.07 N·m
@@ -209,7 +209,8 @@ def test_cli_run_over_emulated_can(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     (session,) = [p for p in tmp_path.iterdir() if p.is_dir()]
     assert (session / "can.blf").stat().st_size > 0
-    assert readers.read_summary(session)["ticks"] == 2000
+    s = readers.read_summary(session)
+    assert s["ticks"] >= 2000 and s["events_by_kind"].get("safety.released") == 1  # 2 s, then the release
 
 
 def test_calibrate_friction_and_eval_tracking_unchanged_over_can(tmp_path: Path) -> None:

@@ -17,7 +17,8 @@ from exoapp.sessions.compare import TIMING_COLUMNS, compare_sessions
 def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Four short --fast hold sessions: two alike, one with another seed, one longer."""
     root = tmp_path_factory.mktemp("compare")
-    runs = {"a": (0, 1.0), "a_again": (0, 1.0), "seed1": (1, 1.0), "longer": (0, 1.5)}
+    # 1.5 s: a session shorter than its closing stop (ramp and release, 1.3 s) runs on to finish it
+    runs = {"a": (0, 1.5), "a_again": (0, 1.5), "seed1": (1, 1.5), "longer": (0, 2.0)}
     return {
         name: run_session(RunOptions(sessions_dir=root / name, duration_s=dur, seed=seed))
         for name, (seed, dur) in runs.items()
@@ -27,7 +28,7 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def test_the_same_command_twice_records_identical_sessions(sessions: dict[str, Path]) -> None:
     c = compare_sessions(sessions["a"], sessions["a_again"])
     assert c.identical, c.lines()
-    assert c.rows == (1000, 1000)
+    assert c.rows == (1500, 1500)
     assert "q_1" in c.compared and "u_5" in c.compared
     assert not set(TIMING_COLUMNS) & set(c.compared)
     res = CliRunner().invoke(app, ["compare", str(sessions["a"]), str(sessions["a_again"])])
@@ -58,7 +59,7 @@ def test_timing_columns_are_compared_only_when_asked(sessions: dict[str, Path]) 
 
 def test_a_longer_session_is_not_identical(sessions: dict[str, Path]) -> None:
     c = compare_sessions(sessions["a"], sessions["longer"])
-    assert c.rows == (1000, 1500)
+    assert c.rows == (1500, 2000)
     assert not c.identical
     assert any("rows differ" in line for line in c.lines())
 

@@ -186,6 +186,48 @@ def test_emergency_stop_input_cuts_torque_at_once(tmp_path: Path) -> None:
     _assert_stopped_safely(s, sig, Flag.ESTOP, "safety.estop", within_s=0.0, estop=True)
 
 
+class RaiseArm(GoTo):
+    target_deg = (-20.0, 45.0, 15.0, 70.0, 15.0)  # the shoulder raised, the elbow bent
+
+
+def test_the_end_lowers_the_arm_slowly_before_the_drives_go_off(tmp_path: Path) -> None:
+    """An empty robot at the end of a session with the shoulder raised: the release lowers it, no
+    joint faster than the release speed (and the few ticks its governor takes to react), and the
+    session ticks on past its duration until the arm is down. Ramping the damping out with the
+    gravity compensation, as before 2026-12-22, swung this shoulder down at 2.3 rad/s."""
+    from exoapp.config import AppConfig
+
+    v = AppConfig().safety.release_speed_rad_s
+    path, s, sig = _run(tmp_path, mode=RaiseArm, duration_s=3.0)
+    kinds = [e["kind"] for e in readers.read_events(path)]
+    assert "safety.released" in kinds and "safety.release_timeout" not in kinds, kinds
+    stopped = sig["safety_state"] == State.STOPPED
+    qd = np.abs(np.stack([sig[f"qd_{i}"] for i in range(1, 6)], 1))
+    assert qd[stopped].max() < 1.5 * v, qd[stopped].max(axis=0)
+    q2 = np.degrees(sig["q_2"])
+    assert q2[np.argmax(stopped)] > 35.0 and q2[-1] < 10.0  # the shoulder came down
+    assert np.abs([sig[f"u_{i}"][-1] for i in range(1, 6)]).max() == 0.0  # then the drives went off
+    assert sig["t"][-1] > 3.5 and s["status"] == "complete"
+    # summary.json's hold: the same fastest speeds, from the hold's first tick to the end
+    from exoapp.sessions.summary import STOPPED_STATE
+
+    assert STOPPED_STATE == State.STOPPED
+    np.testing.assert_allclose(s["hold"]["qd_max_rad_s"], qd[stopped].max(axis=0), rtol=1e-6)
+    assert s["hold"]["duration_s"] == pytest.approx(sig["t"][-1] - sig["t"][np.argmax(stopped)] + 1e-3)
+
+
+def test_a_release_that_takes_too_long_ramps_out_damped_and_says_so(tmp_path: Path) -> None:
+    path, _, sig = _run(tmp_path, mode=RaiseArm, duration_s=3.0, overrides={"safety": {"release_max_s": 1.0}})
+    events = readers.read_events(path)
+    kinds = [e["kind"] for e in events]
+    assert kinds.index("safety.release_timeout") < kinds.index("safety.released"), kinds
+    timeout = next(e for e in events if e["kind"] == "safety.release_timeout")
+    assert "ramping it out" in timeout["message"]
+    assert np.abs([sig[f"u_{i}"][-1] for i in range(1, 6)]).max() == 0.0
+    # release_max_s, then the last ramp (release_s) and the settling time: no longer
+    assert sig["t"][-1] - timeout["t"] < 1.0 + 0.25 + 0.01
+
+
 def test_hold_is_stable_on_the_seas(tmp_path: Path) -> None:
     """A stop while the SEA joints move fast ends in a calm hold: the hold damps each joint where its
     torque acts (motor velocity on joints 3-5). Damping the link velocity through the spring made

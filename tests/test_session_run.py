@@ -276,7 +276,7 @@ class CtrlCAtExit(HoldMode):
         time.sleep(0.2)  # the handler runs in this (main) thread at the next bytecode
         return {"exited": True}
 
-path = run_session(RunOptions(mode=CtrlCAtExit, duration_s=0.5, sessions_dir=Path(sys.argv[1])))
+path = run_session(RunOptions(mode=CtrlCAtExit, duration_s=1.5, sessions_dir=Path(sys.argv[1])))
 print(path)
 """
 
@@ -294,7 +294,7 @@ def test_ctrl_c_while_the_files_are_written_still_completes_them(tmp_path: Path)
     assert "leaked shared_memory" not in res.stderr, res.stderr
     session = Path(res.stdout.strip().splitlines()[-1])
     s = readers.read_summary(session)
-    assert s["status"] == "complete" and s["ticks"] == 500
+    assert s["status"] == "complete" and s["ticks"] == 1500
     assert s["mode_summary"] == {"exited": True}
 
 

@@ -223,7 +223,7 @@ def test_transparent_session_records_the_training_signals(tmp_path: Path, fricti
         )
     )
     sig = readers.signals_numpy(path)
-    assert len(sig["t"]) == 4000
+    assert len(sig["t"]) >= 4000  # 4 s, and the release that lowers the arm after them
     groups = {"q": range(1, 6), "qd": range(1, 6), "tau_e": range(1, 6), "theta": (3, 4, 5)}
     groups |= {"thetad": (3, 4, 5), "z": range(1, 6)}
     for g, idx in groups.items():

@@ -14,9 +14,14 @@ Checks (each a :class:`Flag`, recorded per tick in ``safety_flags`` and as an ev
 How a stop ends (docs/safety.md): the command blends over ``ramp_s`` into a *compliant hold*, gravity
 compensation g(q) with joint damping and no stiffness. A stroke patient's arm strapped to a 7.8 kg
 robot must not drop when the software stops, and a stiff hold would fight a spastic arm; so the robot
-goes limp but weightless. At session end the hold's torque ramps to zero over ``release_s`` while the
-damping lowers the arm slowly. Only an emergency stop cuts torque at once (the hardware button does
-the same by cutting power).
+goes limp but weightless. At session end the release lowers the arm before the drives go off: the
+hold's gravity compensation ramps down joint by joint (over ``release_s`` at the fastest) while the
+damping stays, and rises again on a joint that sinks faster than ``release_speed_rad_s``, so the arm
+sinks slowly to where gravity no longer pulls it; the drives go off when none is left and no joint has
+sunk too fast for ``RELEASE_SETTLE_S`` (or after ``release_max_s`` and a last ramp with the damping on,
+logged). Ramping the damping
+down with the gravity compensation dropped the shoulder of an empty robot 75° at up to 2.3 rad/s.
+Only an emergency stop cuts torque at once (the hardware button does the same by cutting power).
 """
 
 from __future__ import annotations
@@ -94,7 +99,9 @@ class SafetyLimits:
     frozen: float = math.radians(1.0)  # rad: position and integrated velocity apart over a window
     ramp_s: float = 0.25  # blend from the active command into the compliant hold
     hold_damping: float = 3.0  # N·m·s/rad, compliant hold
-    release_s: float = 1.0  # hold torque ramps to zero over this at session end
+    release_s: float = 1.0  # the hold's gravity compensation ramps to zero over at least this at the end
+    release_speed: float = 0.2  # rad/s: the release lowers the arm no faster than this
+    release_max_s: float = 8.0  # a release not done by then ramps the rest out, damped (logged)
     pairs: tuple[PairLimit, ...] = PAIR_LIMITS
 
     @classmethod
@@ -116,6 +123,8 @@ class SafetyLimits:
             ramp_s=sc.ramp_s,
             hold_damping=sc.hold_damping_Nms_rad,
             release_s=sc.release_s,
+            release_speed=sc.release_speed_rad_s,
+            release_max_s=sc.release_max_s,
         )
 
 
@@ -123,6 +132,7 @@ class SafetyLimits:
 _K_NONFINITE, _K_STALE, _K_JUMP, _K_VELOCITY, _K_TAU_E, _K_PAIR = 1, 2, 4, 8, 16, 32
 _A = "f8[:]"  # the caller's vectors (any stride)
 _V = "f8[::1]"  # the safety layer's own
+RELEASE_SETTLE_S = 0.25  # s in which no joint sank too fast, before the drives go off at zero
 
 
 @njit_helper
@@ -259,8 +269,14 @@ class Safety:
         self._frozen_ref = np.zeros(5)
         self._frozen_ref_ok = False
         self._frozen_k = 0
-        self._release = 1.0
+        self._release = np.ones(5)  # each joint's weight of the hold's gravity compensation
         self._releasing = False
+        self._release_k = 0  # ticks since the release began
+        self._calm_k = 0  # ticks in a row in which no joint sank faster than release_speed
+        self._released = False  # the arm is down (or the release timed out): drives off
+        self._forced = False  # release_max_s passed: the gravity compensation ramps out regardless
+        self._g = np.zeros(5)
+        self._measured = True  # this tick's sensors are fresh and finite, with no device fault
         self._hold = np.zeros(5)
         self._wall = np.zeros(5)
         self._wall_on = False
@@ -306,15 +322,49 @@ class Safety:
         self._raise(Flag.ESTOP, reason)
 
     def release(self) -> None:
-        """At session end: ramp the compliant hold's torque to zero."""
+        """At session end: lower the arm in the compliant hold, then turn the drives off."""
         self._releasing = True
 
     @property
     def done(self) -> bool:
-        """Stopped and torque fully ramped down (or emergency-stopped)."""
-        return self.state == State.ESTOPPED or (
-            self.state == State.STOPPED and self._releasing and self._release <= 0.0
-        )
+        """Stopped, the arm lowered and the drives off (or emergency-stopped)."""
+        return self.state == State.ESTOPPED or (self.state == State.STOPPED and self._released)
+
+    def _lower(self, qd: Vec, measured: bool) -> None:
+        """One tick of the release. Each joint's weight r_i of the hold's gravity compensation
+        falls at 1/release_s while that joint does not sink (move the way gravity pulls it)
+        faster than release_speed against the hold's damping, and rises at that rate while it
+        does; a joint held by its friction releases, a lifted one is not held up. The drives go
+        off when every weight is zero and no joint has sunk too fast for RELEASE_SETTLE_S. After
+        release_max_s (logged) the weights fall at 1/release_s regardless, the damping still on.
+        Without a velocity to trust (stale or non-finite sensors, a device fault) they fall so from
+        the start and the drives go off at zero, as before the release steered: nothing measured
+        would show the arm sink."""
+        lim = self.lim
+        step = self.dt / lim.release_s
+        self._release_k += 1
+        if not self._forced and self._release_k * self.dt >= lim.release_max_s:
+            self._forced = True
+            self.log_event(
+                "safety.release_timeout",
+                f"the arm did not come down within {lim.release_max_s:g} s (gravity compensation "
+                f"left on joints {', '.join(f'{x:.0%}' for x in self._release)}): ramping it out "
+                f"over {lim.release_s:g} s",
+            )
+        r, g = self._release, self._g
+        free = self._forced or not measured
+        calm = True
+        for i in range(5):
+            sinking = 0.0 if free else (-qd[i] if g[i] > 0.0 else qd[i])
+            if sinking > lim.release_speed:
+                r[i] = min(1.0, r[i] + step)
+                calm = False
+            else:
+                r[i] = max(0.0, r[i] - step)
+        self._calm_k = self._calm_k + 1 if calm else 0
+        if float(r.max()) <= 0.0 and (not measured or self._calm_k * self.dt >= RELEASE_SETTLE_S):
+            self._released = True
+            self.log_event("safety.released", "the arm is down: drives off")
 
     @property
     def flag_bits(self) -> int:
@@ -355,6 +405,8 @@ class Safety:
             lim.stale_s, self._qd_int, self._pair_ij, self._pair_abcn, lim.soft_margin,
         )  # fmt: skip
         finite = not found & _K_NONFINITE
+        # The release steers by the measured velocity only while the sensors are fresh and finite.
+        self._measured = finite and not found & _K_STALE and not s.faults
         if not finite:
             flags |= F_NONFINITE
             self.request_stop("non-finite sensor value or command", Flag.NONFINITE)
@@ -478,13 +530,16 @@ class Safety:
             # through the spring (non-collocated) drove the motor-spring mode unstable in a hold
             # after a stop (tests/test_safety.py::test_hold_is_stable_on_the_seas).
             thd = s.thetad
+            g = self._g
             if finite:
-                hold[:] = self.dyn.gravity(q)
+                g[:] = self.dyn.gravity(q)
+                hold[:] = g
                 hold[:2] -= lim.hold_damping * qd[:2]
                 hold[2:] -= lim.hold_damping * thd
             else:  # hold the arm where it was last seen: a NaN must not drop it
                 q_ok = np.where(np.isfinite(q), q, self._q_prev)
-                hold[:] = self.dyn.gravity(q_ok) if self._have_prev else 0.0
+                g[:] = self.dyn.gravity(q_ok) if self._have_prev else 0.0
+                hold[:] = g
                 hold[:2] -= lim.hold_damping * np.where(np.isfinite(qd[:2]), qd[:2], 0.0)
                 hold[2:] -= lim.hold_damping * np.where(np.isfinite(thd), thd, 0.0)
             if state is _STOPPING:
@@ -499,9 +554,13 @@ class Safety:
                     self.state = State.STOPPED
                     self.log_event("safety.stopped", f"in compliant hold ({self.stop_reason})")
             else:
-                if self._releasing:
-                    self._release = max(0.0, self._release - self.dt / lim.release_s)
-                np.multiply(hold, self._release, out=out)
+                if self._releasing and not self._released:
+                    self._lower(qd, self._measured)
+                if self._released:
+                    out[:] = 0.0
+                else:  # the hold with its gravity compensation weighted by the release
+                    np.multiply(g, self._release - 1.0, out=out)
+                    out += hold
         if not finite and not math.isfinite(float(_sum(out))):
             out[:] = 0.0
         # active: out = u + wall, in the kernel

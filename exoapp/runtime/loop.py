@@ -100,6 +100,9 @@ class ControlLoop:
         self.ring = ring
         self.events = events
         self.stop_time_s = stop_time_s  # how long a safe stop takes (ramp + release)
+        # A planned end may tick on past the duration for this long while the release lowers the arm
+        # (the safety layer turns the drives off by then: SafetyLimits.release_max_s).
+        self.overtime_s = 0.0
         self.workers: list[Worker] = []
         self.stop_event = threading.Event()
         self.stats = LoopStats()
@@ -233,6 +236,7 @@ class ControlLoop:
         steal0 = machine_steal_s()
         trace = MissTrace() if clock.realtime and self.trace_cpu_wait else None
         n_stop = max(0, n_total - round(self.stop_time_s / dt))
+        n_cap = n_total + round(self.overtime_s / dt)
         realtime = clock.realtime
         if realtime:
             self._start_worker_threads()
@@ -251,7 +255,7 @@ class ControlLoop:
         if realtime:
             self._hold_cpu_latency(latency)
         try:
-            while k < n_total:
+            while k < n_total or (k < n_cap and not safety.done):
                 deadline = t0 + k * dt
                 if trace is not None:
                     trace.mark(deadline - clock.now())
@@ -273,7 +277,7 @@ class ControlLoop:
                                 w.fn(t)
                             except Exception as e:
                                 self._worker_failed(w, e)
-                                next_due[i] = n_total + 1
+                                next_due[i] = n_cap + 1
                 s = self.backend.read()
                 if detector is not None:
                     detector.push(s)  # detector: copy the 21 channels into its ring

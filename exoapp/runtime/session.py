@@ -225,6 +225,7 @@ def run_session(opts: RunOptions, progress: Progress | None = None) -> Path:
                 events=events,
                 stop_time_s=limits.ramp_s + limits.release_s + 0.05,
             )
+            loop.overtime_s = limits.release_max_s + limits.release_s + 0.5
             holder["loop"] = loop
             loop.rt_priority = cfg.loop.rt_priority
             loop.overrun_burst = cfg.loop.overrun_burst

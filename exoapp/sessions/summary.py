@@ -35,6 +35,7 @@ F64 = NDArray[np.float64]
 
 SAFETY_PREFIX = "safety."
 MAX_SAFETY_EVENTS = 1000  # summary.json keeps at most this many safety events (events.jsonl has all)
+STOPPED_STATE = 3  # exoapp.control.safety.State.STOPPED (not imported: the recorder stays light)
 
 HIST_LO_S = 1e-9  # s, lowest bin edge of the lateness and tick-duration histograms
 HIST_LOG_LO = -9
@@ -137,6 +138,8 @@ class SummaryAccumulator:
         self._rom_max = np.zeros(5)
         self._q_lo = np.full(5, np.inf)  # range of motion reached while the mode is in control
         self._q_hi = np.full(5, -np.inf)
+        self._stop_t0 = math.nan  # the first tick in the compliant hold (safety state STOPPED)
+        self._stop_qd_max = np.zeros(5)  # the fastest |q̇| per joint in the hold and its release
         self._w_sum = 0.0
         self._w_n = 0
         self._score_sum = 0.0
@@ -175,6 +178,12 @@ class SummaryAccumulator:
         ok = np.isfinite(err) & active[:, None]
         self._err_sq += np.sum(np.where(ok, err, 0.0) ** 2, axis=0)
         self._err_n += np.sum(ok, axis=0)
+        stopped = _col(rows, "safety_state") == STOPPED_STATE
+        if stopped.any():
+            if math.isnan(self._stop_t0):
+                self._stop_t0 = float(t[stopped][0])
+            qd = np.abs(rows[stopped][:, SLICES["qd"]])
+            self._stop_qd_max = np.fmax(self._stop_qd_max, np.fmax.reduce(qd, axis=0))  # NaN-safe
         qa = np.where(np.isfinite(q) & active[:, None], q, np.nan)
         if active.any():
             with np.errstate(invalid="ignore"):
@@ -273,6 +282,12 @@ class SummaryAccumulator:
                 "max": _finite_list(np.degrees(self._q_hi)),
             },
             "label_anomaly_fraction": self.label_anomaly_ticks / self.ticks if self.ticks else None,
+            "hold": None
+            if math.isnan(self._stop_t0)
+            else {
+                "duration_s": float(self.t_last - self._stop_t0 + (dt if math.isfinite(dt) else 0.0)),
+                "qd_max_rad_s": _finite_list(self._stop_qd_max),
+            },
             "events": self.events,
             "events_by_kind": dict(sorted(self.events_by_kind.items())),
             "safety_events": list(self.safety_events),
