@@ -276,7 +276,6 @@ class Safety:
         self._released = False  # the arm is down (or the release timed out): drives off
         self._forced = False  # release_max_s passed: the gravity compensation ramps out regardless
         self._g = np.zeros(5)
-        self._measured = True  # this tick's sensors are fresh and finite, with no device fault
         self._hold = np.zeros(5)
         self._wall = np.zeros(5)
         self._wall_on = False
@@ -406,7 +405,7 @@ class Safety:
         )  # fmt: skip
         finite = not found & _K_NONFINITE
         # The release steers by the measured velocity only while the sensors are fresh and finite.
-        self._measured = finite and not found & _K_STALE and not s.faults
+        measured = finite and not found & _K_STALE and not s.faults
         if not finite:
             flags |= F_NONFINITE
             self.request_stop("non-finite sensor value or command", Flag.NONFINITE)
@@ -555,11 +554,12 @@ class Safety:
                     self.log_event("safety.stopped", f"in compliant hold ({self.stop_reason})")
             else:
                 if self._releasing and not self._released:
-                    self._lower(qd, self._measured)
+                    self._lower(qd, measured)
                 if self._released:
                     out[:] = 0.0
                 else:  # the hold with its gravity compensation weighted by the release
-                    np.multiply(g, self._release - 1.0, out=out)
+                    np.subtract(self._release, 1.0, out=out)  # in place: no allocation per tick
+                    out *= g
                     out += hold
         if not finite and not math.isfinite(float(_sum(out))):
             out[:] = 0.0
